@@ -1,0 +1,48 @@
+"""sdca_geom: the differentiable geometry of single-camera social distancing assessment.
+
+Camera height and pitch (+ intrinsics) → image-from-world homography ``_I H_W`` → world-from-BEV
+``_W T_B`` → image-from-BEV ``_I H_B`` (BEV-Net, ICCV 2021, §3.3 and supplement A), the BEV scale,
+point maps between the frames, and (in later modules) the BEV warp of feature maps, heatmaps, risk maps
+and the SDCA metrics. Batched, dtype/device preserving, differentiable; imports only torch, kornia and
+numpy. Conventions: ``docs/geometry.md``.
+"""
+
+from ._checks import PITCH_MAX, PITCH_MIN
+from .camera import CITYUHK_FOV_DEG, GroundCamera, focal_from_fov
+from .homography import (
+    bev_center,
+    bev_from_image,
+    bev_from_world,
+    bev_scale,
+    image_from_bev,
+    image_from_bev_jacobian,
+    image_from_world,
+    world_from_bev,
+    world_from_image,
+)
+from .points import bev_to_image, bev_to_world, image_to_bev, image_to_world, world_to_bev, world_to_image
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CITYUHK_FOV_DEG",
+    "PITCH_MAX",
+    "PITCH_MIN",
+    "GroundCamera",
+    "bev_center",
+    "bev_from_image",
+    "bev_from_world",
+    "bev_scale",
+    "bev_to_image",
+    "bev_to_world",
+    "focal_from_fov",
+    "image_from_bev",
+    "image_from_bev_jacobian",
+    "image_from_world",
+    "image_to_bev",
+    "image_to_world",
+    "world_from_bev",
+    "world_from_image",
+    "world_to_bev",
+    "world_to_image",
+]
