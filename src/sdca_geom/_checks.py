@@ -39,7 +39,9 @@ def resolve_dtype_device(named: dict[str, object]) -> tuple[torch.dtype, torch.d
         if value is None or not isinstance(value, Tensor):
             continue
         if not value.is_floating_point():
-            raise TypeError(f"{name} must be a floating-point tensor or a Python number, got dtype {value.dtype}")
+            raise TypeError(
+                f"{name} must be a floating-point tensor or a Python number, got dtype {value.dtype}"
+            )
         if dtype is None:
             dtype, first_dtype = value.dtype, name
         elif value.dtype != dtype:
@@ -50,7 +52,8 @@ def resolve_dtype_device(named: dict[str, object]) -> tuple[torch.dtype, torch.d
             device, first_device = value.device, name
         elif value.device != device:
             raise ValueError(
-                f"{name} is on {value.device} but {first_device} is on {device}: pass all tensors on one device"
+                f"{name} is on {value.device} but {first_device} is on {device}: "
+                "pass all tensors on one device"
             )
     if dtype is None:
         dtype = torch.get_default_dtype()
@@ -163,10 +166,14 @@ def plane_heights_tensor(
         t = torch.tensor(float(plane_height), dtype=dtype, device=device)
     elif isinstance(plane_height, Sequence) and not isinstance(plane_height, str):
         if not all(isinstance(v, Real) and not isinstance(v, bool) for v in plane_height):
-            raise TypeError(f"{name} must be a number, a sequence of numbers or a tensor, got {plane_height!r}")
+            raise TypeError(
+                f"{name} must be a number, a sequence of numbers or a tensor, got {plane_height!r}"
+            )
         t = torch.tensor([float(v) for v in plane_height], dtype=dtype, device=device)
     else:
-        raise TypeError(f"{name} must be a number, a sequence of numbers or a tensor, got {type(plane_height)}")
+        raise TypeError(
+            f"{name} must be a number, a sequence of numbers or a tensor, got {type(plane_height)}"
+        )
     if t.dim() == 0:
         return t.reshape(1, 1).expand(batch, 1), False
     if t.dim() == 1:

@@ -181,4 +181,3 @@ class GroundCamera:
 
     def image_to_bev(self, points: Tensor, bev_size: tuple[int, int], plane_height: float | Tensor = 0.0):
         return _p.image_to_bev(points, *self.as_tuple(), bev_size=bev_size, plane_height=plane_height)
-

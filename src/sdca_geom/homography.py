@@ -58,7 +58,9 @@ def _mat(rows: list[list[Tensor | float]], like: Tensor) -> Tensor:
     """Stack a 3x3 list of broadcastable entries into a ``(..., 3, 3)`` tensor."""
     shape = torch.broadcast_shapes(*[e.shape for row in rows for e in row if isinstance(e, Tensor)])
     flat = [
-        (e.expand(shape) if isinstance(e, Tensor) else like.new_full(shape, float(e))) for row in rows for e in row
+        (e.expand(shape) if isinstance(e, Tensor) else like.new_full(shape, float(e)))
+        for row in rows
+        for e in row
     ]
     return torch.stack(flat, dim=-1).reshape(*shape, 3, 3)
 
@@ -187,7 +189,7 @@ def _iHB_jacobian(
     bev_size: tuple[int, int],
 ) -> tuple[Tensor, Tensor]:
     H_B, W_B = bev_size
-    s, c, d = _iHB_primals(h, hp, a, b, fv, vc, bev_size)
+    s, c, _ = _iHB_primals(h, hp, a, b, fv, vc, bev_size)
     z = torch.zeros_like(s * hp)
     q = vc * a + fv * b
 
@@ -198,7 +200,10 @@ def _iHB_jacobian(
             [
                 z,
                 -((vc * da - fv * db) * s + (vc * a - fv * b) * ds),
-                (vc * da - fv * db) * c + (vc * a - fv * b) * dc + dhp * (fv * a + vc * b) + hp * (fv * da + vc * db),
+                (vc * da - fv * db) * c
+                + (vc * a - fv * b) * dc
+                + dhp * (fv * a + vc * b)
+                + hp * (fv * da + vc * db),
             ],
             [z, -(da * s + a * ds), da * c + a * dc + dhp * b + hp * db],
         ]
@@ -296,7 +301,9 @@ def image_from_world(
     """
     h, th, k, batch = _prepare(height, pitch, {"fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height)
     _, hp, grouped = _planes(plane_height, h, batch)
-    a, b, fu_, fv_, uc_, vc_ = _expand_cam(grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"])
+    a, b, fu_, fv_, uc_, vc_ = _expand_cam(
+        grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"]
+    )
     return _iHW(hp, a, b, fu_, fv_, uc_, vc_)
 
 
@@ -322,7 +329,9 @@ def world_from_image(
     h, th, k, batch = _prepare(height, pitch, {"fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height)
     _, hp, grouped = _planes(plane_height, h, batch)
     _check_rel_height(hp)
-    a, b, fu_, fv_, uc_, vc_ = _expand_cam(grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"])
+    a, b, fu_, fv_, uc_, vc_ = _expand_cam(
+        grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"]
+    )
     return _WHI(hp, a, b, fu_, fv_, uc_, vc_)
 
 
@@ -449,7 +458,9 @@ def image_from_bev(
     h, th, k, batch = _prepare(height, pitch, {"fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height)
     size = bev_size_tuple(bev_size)
     hc, hp, grouped = _planes(plane_height, h, batch)
-    a, b, fu_, fv_, uc_, vc_ = _expand_cam(grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"])
+    a, b, fu_, fv_, uc_, vc_ = _expand_cam(
+        grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"]
+    )
     return _iHB(hc, hp, a, b, fu_, fv_, uc_, vc_, size)
 
 
@@ -477,7 +488,9 @@ def bev_from_image(
     size = bev_size_tuple(bev_size)
     hc, hp, grouped = _planes(plane_height, h, batch)
     _check_rel_height(hp)
-    a, b, fu_, fv_, uc_, vc_ = _expand_cam(grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"])
+    a, b, fu_, fv_, uc_, vc_ = _expand_cam(
+        grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"]
+    )
     return _BHI(hc, hp, a, b, fu_, fv_, uc_, vc_, size)
 
 
@@ -506,5 +519,7 @@ def image_from_bev_jacobian(
     h, th, k, batch = _prepare(height, pitch, {"fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height)
     size = bev_size_tuple(bev_size)
     hc, hp, grouped = _planes(plane_height, h, batch)
-    a, b, fu_, fv_, uc_, vc_ = _expand_cam(grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"])
+    a, b, fu_, fv_, uc_, vc_ = _expand_cam(
+        grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"]
+    )
     return _iHB_jacobian(hc, hp, a, b, fu_, fv_, uc_, vc_, size)

@@ -44,13 +44,17 @@ def _prepare_points(points: Tensor, named: dict[str, ArgLike], plane_height: obj
         raise ValueError(f"points have batch size {B} but the camera arguments have {batch}")
     tensors = [t.expand(B) for t in tensors]
     cam = dict(zip(named.keys(), tensors, strict=True))
-    check_camera(cam["height"], cam["pitch"], **{k: v for k, v in cam.items() if k not in ("height", "pitch")})
+    check_camera(
+        cam["height"], cam["pitch"], **{k: v for k, v in cam.items() if k not in ("height", "pitch")}
+    )
     ph = None
     if plane_height is not None:
         dtype, device = tensors[0].dtype, tensors[0].device
         if isinstance(plane_height, Tensor):
             if not plane_height.is_floating_point():
-                raise TypeError(f"plane_height must be a floating-point tensor, got dtype {plane_height.dtype}")
+                raise TypeError(
+                    f"plane_height must be a floating-point tensor, got dtype {plane_height.dtype}"
+                )
             if plane_height.dim() == 0:
                 ph = plane_height.reshape(1, 1).expand(B, N)
             elif tuple(plane_height.shape) == (B, N):
@@ -63,7 +67,9 @@ def _prepare_points(points: Tensor, named: dict[str, ArgLike], plane_height: obj
         elif isinstance(plane_height, int | float) and not isinstance(plane_height, bool):
             ph = torch.full((B, N), float(plane_height), dtype=dtype, device=device)
         else:
-            raise TypeError(f"plane_height must be a number or a (B, N) tensor, got {type(plane_height).__name__}")
+            raise TypeError(
+                f"plane_height must be a number or a (B, N) tensor, got {type(plane_height).__name__}"
+            )
         check_finite(plane_height=ph)
     return points.to(tensors[0].dtype), cam, ph
 

@@ -1,0 +1,1 @@
+"""One module per ``sdca`` subcommand, each with ``register(subparsers)``."""
