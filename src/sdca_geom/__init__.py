@@ -9,6 +9,7 @@ numpy. Conventions: ``docs/geometry.md``.
 
 from ._checks import PITCH_MAX, PITCH_MIN
 from .camera import CITYUHK_FOV_DEG, GroundCamera, focal_from_fov
+from .heatmaps import render_heatmap
 from .homography import (
     bev_center,
     bev_from_image,
@@ -41,6 +42,7 @@ __all__ = [
     "image_from_world",
     "image_to_bev",
     "image_to_world",
+    "render_heatmap",
     "world_from_bev",
     "world_from_image",
     "world_to_bev",
