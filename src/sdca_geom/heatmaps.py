@@ -14,13 +14,16 @@ silent are collected in ``docs/protocol.md``.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from ._checks import bev_size_tuple
+from .camera import GroundCamera
 
-__all__ = ["render_heatmap"]
+__all__ = ["BEVPoints", "bev_points", "heatmap_peaks", "render_bev_map", "render_heatmap"]
 
 #: Smallest accepted ``sigma``: the truncation disc of radius ``3 sigma`` must always contain the pixel
 #: nearest to the centre (at most ``sqrt(2)/2`` px away), otherwise a person could render as nothing.
@@ -154,3 +157,178 @@ def render_heatmap(
     out = torch.zeros(B * H * W, dtype=dtype, device=device)
     out.index_add_(0, flat.reshape(-1), g.reshape(-1))
     return out.view(B, 1, H, W)
+
+
+class BEVPoints(NamedTuple):
+    """Feet mapped to the ground: BEV pixels, world metres and which of them are people."""
+
+    bev: Tensor  #: ``(B, N, 2)`` BEV pixel coordinates ``(u^B, v^B)``.
+    world: Tensor  #: ``(B, N, 2)`` ground-plane world coordinates ``(x, y)`` in metres.
+    valid: Tensor  #: ``(B, N)`` bool: a valid input point whose ray meets the ground in front of the camera.
+
+
+def bev_points(
+    feet_points: Tensor, camera: GroundCamera, bev_size: tuple[int, int], valid: Tensor | None = None
+) -> BEVPoints:
+    r"""Annotated feet in the image → BEV pixels :math:`{}_I H_B^{-1} q` and world metres (paper §3.3).
+
+    Args:
+        feet_points: ``(B, N, 2)`` image pixels ``(u, v)`` of the feet, in pixels of the image that the
+            camera's intrinsics refer to; padded entries may hold anything.
+        camera: ``B`` cameras (or one, shared by the batch).
+        bev_size: ``(H_B, W_B)``.
+        valid: ``None``, a ``(B, N)`` bool mask or ``(B,)`` counts, as in :func:`render_heatmap`.
+
+    Returns:
+        :class:`BEVPoints` ``(bev, world, valid)``; ``valid`` also drops feet at or above the horizon (their
+        ray never meets the ground in front of the camera). Where ``valid`` is False the coordinates are
+        meaningless.
+    """
+    _check_points(feet_points, "feet_points")
+    if not isinstance(camera, GroundCamera):
+        raise TypeError(f"camera must be a GroundCamera, got {type(camera).__name__}")
+    size = bev_size_tuple(bev_size)
+    B, N = feet_points.shape[0], feet_points.shape[1]
+    if camera.batch_size not in (1, B):
+        raise ValueError(f"feet_points have batch size {B} but camera has {camera.batch_size}")
+    mask = _validity(valid, B, N, feet_points.device)
+    pts = feet_points.to(camera.dtype)
+    pts = torch.where(mask.unsqueeze(-1), pts, torch.zeros((), dtype=pts.dtype, device=pts.device))
+    bev, front_b = camera.image_to_bev(pts, size)
+    world, front_w = camera.image_to_world(pts)
+    return BEVPoints(bev, world, mask & front_b & front_w)
+
+
+def render_bev_map(
+    feet_points: Tensor,
+    camera: GroundCamera,
+    bev_size: tuple[int, int],
+    sigma: float = 5.0,
+    valid: Tensor | None = None,
+) -> Tensor:
+    r"""The BEV location map :math:`M_{BEV}` of annotated feet (paper §3.3): :func:`bev_points` followed by
+    :func:`render_heatmap` on the BEV grid (σ in BEV pixels, 5 in the paper).
+
+    Returns:
+        ``(B, 1, H_B, W_B)`` in the camera's dtype; it sums to the number of valid people whose BEV position
+        falls inside the map.
+    """
+    pts = bev_points(feet_points, camera, bev_size, valid)
+    return render_heatmap(pts.bev, bev_size_tuple(bev_size), sigma=sigma, valid=pts.valid)
+
+
+def _check_map(heatmap: Tensor, name: str = "heatmap") -> None:
+    if not isinstance(heatmap, Tensor):
+        raise TypeError(f"{name} must be a tensor of shape (B, 1, H, W), got {type(heatmap).__name__}")
+    if heatmap.dim() != 4 or heatmap.shape[1] != 1:
+        raise ValueError(f"{name} must have shape (B, 1, H, W), got {tuple(heatmap.shape)}")
+    if not heatmap.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got dtype {heatmap.dtype}")
+
+
+def heatmap_peaks(heatmap: Tensor, nms_size: int = 5, threshold: float = 1e-3) -> list[Tensor]:
+    r"""Peak pixels of a batch of heatmaps: the protocol's non-maximum suppression (paper §3.4).
+
+    A pixel is a candidate when it equals the maximum of the ``nms_size × nms_size`` window centred on it
+    (the window is cut at the map border, i.e. the map is padded with ``-inf``, so people at the border are
+    kept) and its value is strictly above ``threshold``. Candidates that touch (8-connectivity) form a
+    plateau of equal values (two touching candidates are each other's window maximum, so they are equal);
+    each plateau gives one peak, represented by its first pixel in raster order (smallest row, then
+    smallest column). Equal maxima that do not touch are separate peaks.
+
+    Unlike :func:`kornia.geometry.subpix.nms2d`, the border is seen and ties are kept once.
+
+    Args:
+        heatmap: ``(B, 1, H, W)``, finite.
+        nms_size: odd window size in pixels (5 in the paper).
+        threshold: peaks must be ``> threshold`` (1e-3 in the paper), compared exactly whatever the dtype.
+
+    Returns:
+        ``B`` tensors of shape ``(K_b, 2)``, int64 pixel coordinates ``(u, v)`` (column, row), in raster
+        order.
+
+    Example:
+        >>> m = torch.zeros(1, 1, 5, 6)
+        >>> m[0, 0, 0, 0] = m[0, 0, 3, 4] = m[0, 0, 3, 5] = 1.0
+        >>> heatmap_peaks(m)[0].tolist()
+        [[0, 0], [4, 3]]
+    """
+    _check_map(heatmap)
+    if isinstance(nms_size, bool) or not isinstance(nms_size, int) or nms_size < 1 or nms_size % 2 == 0:
+        raise ValueError(f"nms_size must be a positive odd integer, got {nms_size!r}")
+    if isinstance(threshold, bool) or not isinstance(threshold, int | float) or not math.isfinite(threshold):
+        raise TypeError(f"threshold must be a finite number, got {threshold!r}")
+    if not bool(torch.isfinite(heatmap).all()):
+        raise ValueError("heatmap must be finite (no NaN or inf)")
+    x = heatmap.detach()[:, 0]
+    cand = (x == _window_max(x, nms_size)) & _compare(x, threshold, strict=True)
+    nz = torch.nonzero(cand)  # (K, 3): b, v, u in raster order
+    if nz.shape[0] > 0:
+        nz = nz[_first_of_each_plateau(cand, nz)]
+    counts = torch.bincount(nz[:, 0], minlength=x.shape[0]).tolist()
+    return list(torch.split(nz[:, [2, 1]], counts))
+
+
+def _compare(x: Tensor, threshold: float, strict: bool) -> Tensor:
+    """``x > threshold`` (``strict``) or ``x >= threshold`` with the real number ``threshold``, exactly.
+
+    A plain comparison rounds the threshold to ``x``'s dtype first (1e-3 becomes 1.0000000475e-3 in
+    float32), so a float32 and a float64 copy of one map could disagree.
+    """
+    t = torch.tensor(threshold, dtype=x.dtype).item()
+    if t > threshold or (t == threshold and not strict):
+        return x >= t
+    return x > t
+
+
+def _window_max(x: Tensor, size: int) -> Tensor:
+    """Maximum over the ``size × size`` window centred on each pixel of ``(B, H, W)``, cut at the border.
+
+    Equal to ``F.max_pool2d(x, size, 1, size // 2)`` (which pads with ``-inf``), separably with shifted
+    maxima: about 10× faster on the CPU at 384×512.
+    """
+    r = size // 2
+    if r == 0:
+        return x
+    H, W = x.shape[-2:]
+    xp = F.pad(x, (0, 0, r, r), value=float("-inf"))
+    m = xp[..., 0:H, :]
+    for i in range(1, size):
+        m = torch.maximum(m, xp[..., i : i + H, :])
+    mp = F.pad(m, (r, r), value=float("-inf"))
+    m = mp[..., 0:W]
+    for i in range(1, size):
+        m = torch.maximum(m, mp[..., i : i + W])
+    return m
+
+
+_NEIGHBOURS = [(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if (dv, du) != (0, 0)]
+
+
+def _first_of_each_plateau(cand: Tensor, nz: Tensor) -> Tensor:
+    """Boolean selector over the candidates ``nz`` (raster order): the first pixel of each 8-connected
+    component of ``cand``. Works on the (sparse) candidate list, not on the whole map."""
+    B, H, W = cand.shape
+    K = nz.shape[0]
+    b, v, u = nz[:, 0:1], nz[:, 1:2] + 1, nz[:, 2:3] + 1  # +1: coordinates in the 1-px padded map
+    dv = torch.tensor([o[0] for o in _NEIGHBOURS], device=cand.device)
+    du = torch.tensor([o[1] for o in _NEIGHBOURS], device=cand.device)
+    padded = torch.zeros(B, H + 2, W + 2, dtype=torch.bool, device=cand.device)
+    padded[:, 1:-1, 1:-1] = cand
+    if not bool(padded[b, v + dv, u + du].any()):
+        return torch.ones(K, dtype=torch.bool, device=cand.device)  # no plateau larger than one pixel
+    index = torch.full((B, H + 2, W + 2), -1, dtype=torch.long, device=cand.device)
+    own = torch.arange(K, device=cand.device)
+    index[b[:, 0], v[:, 0], u[:, 0]] = own
+    nbr = index[b, v + dv, u + du]  # (K, 8), -1 where the neighbour is not a candidate
+    has = nbr >= 0
+    nbr = nbr.clamp(min=0)
+    # Min-label propagation with pointer jumping; labels are candidate indices, so the smallest label of
+    # a component is its first pixel in raster order.
+    label = own
+    while True:
+        nxt = torch.minimum(label, torch.where(has, label[nbr], K).amin(dim=1))
+        nxt = nxt[nxt]
+        if torch.equal(nxt, label):
+            return label == own
+        label = nxt
