@@ -22,27 +22,45 @@ from .homography import (
     world_from_image,
 )
 from .points import bev_to_image, bev_to_world, image_to_bev, image_to_world, world_to_bev, world_to_image
+from .warp import (
+    HEAD_PLANE_HEIGHTS,
+    HEIGHT_MIN,
+    BEVTransform,
+    GroupBEVTransform,
+    bev_roi_mask,
+    bev_warp,
+    image_warp,
+    warp_homography,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
     "CITYUHK_FOV_DEG",
+    "HEAD_PLANE_HEIGHTS",
+    "HEIGHT_MIN",
     "PITCH_MAX",
     "PITCH_MIN",
+    "BEVTransform",
     "GroundCamera",
+    "GroupBEVTransform",
     "bev_center",
     "bev_from_image",
     "bev_from_world",
+    "bev_roi_mask",
     "bev_scale",
     "bev_to_image",
     "bev_to_world",
+    "bev_warp",
     "focal_from_fov",
     "image_from_bev",
     "image_from_bev_jacobian",
     "image_from_world",
     "image_to_bev",
     "image_to_world",
+    "image_warp",
     "render_heatmap",
+    "warp_homography",
     "world_from_bev",
     "world_from_image",
     "world_to_bev",

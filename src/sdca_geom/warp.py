@@ -1,0 +1,572 @@
+r"""The BEV-Transform: differentiable warps of image-view feature maps onto the BEV grid (paper §4.2, 4.3).
+
+Backward sampling (paper eq. grid_transform): every BEV pixel ``(u^B, v^B)`` is mapped by the
+image-from-BEV homography :math:`{}_I H_B` of a plane at height ``h0`` to an image point ``(u, v)``, and
+the feature map is read there with bilinear interpolation. Conventions (``docs/warp.md``):
+
+* pixel centres are integers (``align_corners=True``), intrinsics are in pixels of the warped map;
+* **zero** outside the image (bilinear taps outside the image read zero, as ``grid_sample`` with
+  ``padding_mode="zeros"``) and wherever the plane point is not in front of the camera (depth, the third
+  homogeneous coordinate of :math:`{}_I H_B [u^B, v^B, 1]^\top`, is ``≤ 0``);
+* the warp is used with *predicted* poses, so for any finite pose it returns finite values and
+  gradients: the pitch is clamped into ``[PITCH_MIN, π/2]`` and the camera height to at least
+  :data:`HEIGHT_MIN` (gradients pass where the value was not clamped, as with :func:`torch.clamp`).
+  Shapes, dtypes, sizes and non-finite values still raise.
+
+The fast path is a 4-tap gather over a channels-last view of the features,
+:func:`torch.nn.functional.embedding_bag` with per-tap bilinear weights, which reads each tap's ``C``
+contiguous values once and writes every output value once; autograd through it is exact for the
+features and, through the tap weights, for the sampling coordinates and hence the pose. Results are
+views with channels-last strides (physically ``(B, M, H_B, W_B, C)``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from . import homography as _h
+from ._checks import (
+    PITCH_MAX,
+    PITCH_MIN,
+    ArgLike,
+    bev_size_tuple,
+    camera_tensors,
+    check_finite,
+    check_positive,
+    plane_heights_tensor,
+)
+from .camera import GroundCamera
+
+__all__ = [
+    "HEAD_PLANE_HEIGHTS",
+    "HEIGHT_MIN",
+    "BEVTransform",
+    "GroupBEVTransform",
+    "bev_roi_mask",
+    "bev_warp",
+    "image_warp",
+    "warp_homography",
+]
+
+#: The head planes of the group BEV-Transform (paper §4.3): 1.1 m, 1.2 m, ..., 1.8 m.
+HEAD_PLANE_HEIGHTS: tuple[float, ...] = tuple(round(1.1 + 0.1 * i, 1) for i in range(8))
+
+#: Smallest camera height (metres) the warp uses: predicted heights below it are clamped to it (the BEV
+#: scale is proportional to the height, so ``h = 0`` would collapse the BEV map onto one image point).
+HEIGHT_MIN = 1e-3
+
+
+# --------------------------------------------------------------------------------------------------
+# Sampling core (unchecked): coordinates -> 4 bilinear taps -> embedding_bag gather.
+# --------------------------------------------------------------------------------------------------
+
+
+def _depth_floor(dtype: torch.dtype) -> float:
+    """Depths in ``(0, floor]`` count as "not in front" (``finfo(dtype).tiny ** 0.25``).
+
+    ``dtype`` is the caller's (camera/homography) dtype, in which the gradients come back. The
+    coordinate derivatives grow like ``W / depth``; the floor keeps them, and the quotient rule's
+    ``X / (w * w)`` of masked-out pixels, many orders below overflow (3e-10 m for float32).
+    """
+    if dtype in _REDUCED:
+        dtype = torch.float32
+    return torch.finfo(dtype).tiny ** 0.25
+
+
+def _project(homography: Tensor, dsize: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+    """Apply ``(..., 3, 3)`` destination->source homographies to the pixel grid of ``dsize``.
+
+    Returns the homogeneous ``(X, Y, w)``, each ``(..., H_d, W_d)``.
+    """
+    Hd, Wd = dsize
+    ub = torch.arange(Wd, dtype=homography.dtype, device=homography.device)
+    vb = torch.arange(Hd, dtype=homography.dtype, device=homography.device).unsqueeze(-1)
+    h = homography[..., None, None, :, :]
+    X = h[..., 0, 0] * ub + (h[..., 0, 1] * vb + h[..., 0, 2])
+    Y = h[..., 1, 0] * ub + (h[..., 1, 1] * vb + h[..., 1, 2])
+    w = h[..., 2, 0] * ub + (h[..., 2, 1] * vb + h[..., 2, 2])
+    return X, Y, w
+
+
+def _sample(
+    features: Tensor, X: Tensor, Y: Tensor, w: Tensor, grad_dtype: torch.dtype, min_depth: float = 0.0
+) -> Tensor:
+    """Bilinear sampling of ``features (B, C, H, W)`` at ``(X / w, Y / w)``; zero where ``w ≤ min_depth``.
+
+    ``X, Y, w``: ``(B, M, H_d, W_d)`` in the geometry dtype. Returns ``(B, M, C, H_d, W_d)`` in the dtype
+    of ``features``, a view of a ``(B, M, H_d, W_d, C)`` tensor.
+    """
+    B, C, H, W = features.shape
+    _, M, Hd, Wd = w.shape
+    thr = max(float(min_depth), _depth_floor(grad_dtype))
+    front = w > thr
+    w_safe = torch.where(front, w, torch.ones_like(w))
+    u = X / w_safe
+    v = Y / w_safe
+    # Pixels whose four taps all fall outside the image read zero; excluding them here also keeps the
+    # integer conversion below in range. NaN compares false, so it can never leak through.
+    valid = front & (u > -1) & (u < W) & (v > -1) & (v < H)
+    zero = torch.zeros_like(u)
+    u = torch.where(valid, u, zero)
+    v = torch.where(valid, v, zero)
+    u0f = torch.floor(u.detach())
+    v0f = torch.floor(v.detach())
+    au = u - u0f  # differentiable in u; floor has zero derivative
+    av = v - v0f
+    u0 = u0f.to(torch.int64)
+    v0 = v0f.to(torch.int64)
+    base = torch.arange(B, device=w.device, dtype=torch.int64).view(B, 1, 1, 1) * (H * W)
+    idx, wts = [], []
+    for dv, fv_ in ((0, 1 - av), (1, av)):
+        vv = v0 + dv
+        in_v = valid & (vv >= 0) & (vv < H)
+        row = base + vv.clamp(0, H - 1) * W
+        for du, fu_ in ((0, 1 - au), (1, au)):
+            uu = u0 + du
+            inb = in_v & (uu >= 0) & (uu < W)
+            idx.append(row + uu.clamp(0, W - 1))
+            # Out-of-image taps point at a real row with weight exactly 0 (and zero derivative), which
+            # is grid_sample's zero padding without a padded copy of the features.
+            wts.append(fu_ * fv_ * inb.to(fu_.dtype))
+    idx_t = torch.stack(idx, dim=-1).reshape(-1, 4)
+    wts_t = torch.stack(wts, dim=-1).reshape(-1, 4).to(features.dtype)
+    table = features.permute(0, 2, 3, 1).reshape(B * H * W, C)  # a view for channels-last input
+    out = F.embedding_bag(idx_t, table, mode="sum", per_sample_weights=wts_t)
+    return out.view(B, M, Hd, Wd, C).permute(0, 1, 4, 2, 3)
+
+
+# --------------------------------------------------------------------------------------------------
+# Boundary checks.
+# --------------------------------------------------------------------------------------------------
+
+_REDUCED = (torch.float16, torch.bfloat16)
+
+
+def _check_features(features: object, name: str = "features") -> Tensor:
+    if not isinstance(features, Tensor):
+        raise TypeError(f"{name} must be a tensor of shape (B, C, H, W), got {type(features).__name__}")
+    if features.dim() != 4:
+        raise ValueError(f"{name} must have shape (B, C, H, W), got shape {tuple(features.shape)}")
+    if not features.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got dtype {features.dtype}")
+    if features.numel() == 0:
+        raise ValueError(f"{name} must be non-empty, got shape {tuple(features.shape)}")
+    return features
+
+
+def _geometry_dtype(device: torch.device) -> torch.dtype:
+    # Sampling coordinates are computed in float64 whatever the feature dtype: they are tiny next to the
+    # gather, and float32 coordinates (a float32 homography, grid_sample's normalisation round trip)
+    # alone cost up to 1e-4 on unit-variance features near the horizon. MPS has no float64.
+    return torch.float32 if device.type == "mps" else torch.float64
+
+
+def _camera(
+    features: Tensor,
+    height: ArgLike,
+    pitch: ArgLike,
+    fu: ArgLike,
+    fv: ArgLike,
+    uc: ArgLike | None,
+    vc: ArgLike | None,
+    plane_heights: object,
+    image_size: tuple[int, int],
+):
+    """Checked, clamped camera tensors, ``(B,)`` each, and ``(B, M)`` plane heights, in float64."""
+    H, W = image_size
+    named = {
+        "height": height,
+        "pitch": pitch,
+        "fu": fu,
+        "fv": fv,
+        "uc": W / 2.0 if uc is None else uc,
+        "vc": H / 2.0 if vc is None else vc,
+    }
+    extra: dict[str, object] = {}
+    if features.dtype not in _REDUCED:
+        # float32/float64 features fix the geometry dtype: a camera in another dtype is rejected rather
+        # than silently promoted. Half-precision features are sampled with float32 (or float64) geometry.
+        extra["features"] = features
+    if isinstance(plane_heights, Tensor):
+        extra["plane_heights"] = plane_heights
+    tensors, batch = camera_tensors(named, extra)
+    B = features.shape[0]
+    if batch not in (1, B):
+        raise ValueError(f"features have batch size {B} but the camera arguments have batch size {batch}")
+    cdt = tensors[0].dtype
+    gdt = _geometry_dtype(features.device)
+    h, th, fu_, fv_, uc_, vc_ = (t.to(gdt).expand(B) for t in tensors)
+    check_finite(height=h, pitch=th, fu=fu_, fv=fv_, uc=uc_, vc=vc_)
+    check_positive(fu=fu_, fv=fv_)
+    ph, _ = plane_heights_tensor(plane_heights, B, gdt, h.device, name="plane_heights")
+    check_finite(plane_heights=ph)
+    h = h.clamp(min=HEIGHT_MIN)
+    th = th.clamp(PITCH_MIN, PITCH_MAX)
+    return cdt, h, th, fu_, fv_, uc_, vc_, ph
+
+
+def _ihb(h, th, fu, fv, uc, vc, ph, bev_size) -> Tensor:
+    """``(B, M, 3, 3)`` image-from-BEV homographies for ``(B,)`` cameras and ``(B, M)`` planes."""
+    c = lambda t: t.unsqueeze(-1)
+    return _h._iHB(c(h), c(h) - ph, c(torch.cos(th)), c(torch.sin(th)), c(fu), c(fv), c(uc), c(vc), bev_size)
+
+
+# --------------------------------------------------------------------------------------------------
+# Public functions.
+# --------------------------------------------------------------------------------------------------
+
+
+def warp_homography(
+    features: Tensor, homography: Tensor, dsize: tuple[int, int], min_depth: float = 0.0
+) -> Tensor:
+    r"""Warp a feature map by arbitrary destination-to-source homographies (the general path).
+
+    For every destination pixel ``(x, y)`` (integers are pixel centres),
+    ``(X, Y, w)^T = H (x, y, 1)^T`` and the output is ``features`` bilinearly sampled at
+    ``(X / w, Y / w)`` with zero padding; it is **zero** where ``w ≤ min_depth`` (points behind the
+    camera for a projective ``H`` whose third row gives the depth). Same exactness and gradients as
+    ``grid_sample(..., align_corners=True, padding_mode="zeros")`` on the grid ``H`` defines, and as
+    Kornia's ``homography_warp(..., normalized_coordinates=False)`` away from its ``w`` handling.
+
+    Args:
+        features: ``(B, C, H, W)`` floating tensor, any strides (channels-last input avoids one copy).
+        homography: ``(B, 3, 3)`` or ``(B, M, 3, 3)`` destination-to-source homographies in pixels,
+            floating, finite. For float32/float64 features it must have their dtype.
+        dsize: ``(H_d, W_d)`` of the output.
+        min_depth: destination pixels with ``w ≤ min_depth`` read zero. A floor of
+            ``finfo(homography.dtype).tiny ** 0.25`` always applies, so values and gradients stay
+            finite.
+
+    Returns:
+        ``(B, C, H_d, W_d)`` for ``(B, 3, 3)`` homographies, else ``(B, M, C, H_d, W_d)``; in the dtype
+        of ``features``, with channels-last strides (physically ``(B, M, H_d, W_d, C)``).
+
+    Raises:
+        TypeError: non-tensor or integer inputs, a homography dtype different from the features'.
+        ValueError: wrong shapes, batch mismatch, ``dsize`` not two positive integers, non-finite H.
+
+    Example:
+        >>> x = torch.arange(12.0).view(1, 1, 3, 4)
+        >>> shift = torch.tensor([[[1.0, 0.0, 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]])
+        >>> warp_homography(x, shift, (3, 4))[0, 0, 0]
+        tensor([1., 2., 3., 0.])
+    """
+    features = _check_features(features)
+    if not isinstance(homography, Tensor):
+        raise TypeError(f"homography must be a tensor, got {type(homography).__name__}")
+    if not homography.is_floating_point():
+        raise TypeError(f"homography must be a floating-point tensor, got dtype {homography.dtype}")
+    if homography.dim() not in (3, 4) or tuple(homography.shape[-2:]) != (3, 3):
+        raise ValueError(
+            f"homography must have shape (B, 3, 3) or (B, M, 3, 3), got {tuple(homography.shape)}"
+        )
+    if homography.shape[0] != features.shape[0]:
+        raise ValueError(
+            f"homography has batch size {homography.shape[0]} but features have {features.shape[0]}"
+        )
+    if features.dtype not in _REDUCED and homography.dtype != features.dtype:
+        raise TypeError(
+            f"homography has dtype {homography.dtype} but features have {features.dtype}: "
+            "pass both in one dtype"
+        )
+    if homography.device != features.device:
+        raise ValueError(f"homography is on {homography.device} but features are on {features.device}")
+    if homography.dim() == 4 and homography.shape[1] == 0:
+        raise ValueError("homography must hold at least one matrix per image, got M = 0")
+    check_finite(homography=homography)
+    if not isinstance(min_depth, int | float) or isinstance(min_depth, bool) or not math.isfinite(min_depth):
+        raise ValueError(f"min_depth must be a finite number, got {min_depth!r}")
+    size = bev_size_tuple(dsize, name="dsize")
+    single = homography.dim() == 3
+    Hm = homography.unsqueeze(1) if single else homography
+    gdt = Hm.dtype
+    X, Y, w = _project(Hm.to(_geometry_dtype(Hm.device)), size)
+    out = _sample(features, X, Y, w, gdt, min_depth)
+    return out[:, 0] if single else out
+
+
+def bev_warp(
+    features: Tensor,
+    height: ArgLike,
+    pitch: ArgLike,
+    fu: ArgLike,
+    fv: ArgLike,
+    uc: ArgLike | None = None,
+    vc: ArgLike | None = None,
+    plane_heights: object = (0.0,),
+    bev_size: tuple[int, int] | None = None,
+) -> Tensor:
+    r"""BEV-Transform of an image-view feature map onto a group of horizontal planes (paper §4.2-4.3).
+
+    For each plane ``h0`` and BEV pixel ``(u^B, v^B)``, the image point
+    :math:`[u, v, 1]^\top \sim {}_I H_B(h - h_0, \theta) [u^B, v^B, 1]^\top` (paper eq. grid_transform,
+    :func:`sdca_geom.image_from_bev`) is read from ``features`` by bilinear interpolation
+    (``align_corners=True`` pixel centres, zero padding). The output is **zero** outside the image and
+    where the plane point's depth (third homogeneous coordinate) is ``≤ 0``: behind the camera, beyond
+    the horizon, or on a plane at or above the camera.
+
+    Differentiable in ``features``, ``height``, ``pitch``, ``fu``, ``fv``, ``uc``, ``vc`` and tensor
+    ``plane_heights`` (exact autograd; double backward is not supported by the gather). Finite for any
+    finite pose: the pitch is clamped into ``[PITCH_MIN, π/2]`` and the height to ``≥ HEIGHT_MIN``, and
+    the gradient of a clamped value is zero.
+
+    Args:
+        features: ``(B, C, H, W)`` floating feature map (any strides; channels-last saves a copy).
+        height: camera height ``h``, metres, scalar or ``(B,)``.
+        pitch: ``θ`` below the horizon, radians, scalar or ``(B,)``.
+        fu, fv: focal lengths in pixels **of this feature map** (a stride-8 map takes the image's
+            intrinsics times 1/8, paper §4.2), ``> 0``.
+        uc, vc: principal point in pixels of this map; default ``W / 2``, ``H / 2``.
+        plane_heights: plane heights ``h0`` in metres: a sequence or ``(M,)`` tensor shared by the
+            batch, or ``(B, M)``. Default: the ground only.
+        bev_size: ``(H_B, W_B)``; default ``(H, W)``. The BEV scale follows from ``H_B``
+            (:func:`sdca_geom.bev_scale`).
+
+    Returns:
+        ``(B, M, C, H_B, W_B)`` in the dtype of ``features``, with channels-last strides (physically
+        ``(B, M, H_B, W_B, C)``; ``reshape(B * M, C, H_B, W_B)`` is a ``torch.channels_last`` view).
+
+    Raises:
+        TypeError: non-tensor or integer features, integer camera tensors, a camera dtype different
+            from float32/float64 features.
+        ValueError: features not 4-D, batch mismatch, an empty plane group, ``bev_size`` not two
+            positive integers, non-finite arguments, ``fu`` or ``fv`` not positive.
+
+    Example:
+        >>> f = torch.randn(2, 16, 48, 64)
+        >>> bev_warp(f, torch.tensor([6.0, 9.0]), 0.5, 60.0, 60.0, plane_heights=(0.0, 1.5)).shape
+        torch.Size([2, 2, 16, 48, 64])
+    """
+    features = _check_features(features)
+    size = (features.shape[2], features.shape[3]) if bev_size is None else bev_size_tuple(bev_size)
+    if isinstance(plane_heights, int | float) and not isinstance(plane_heights, bool):
+        plane_heights = (float(plane_heights),)
+    cdt, h, th, fu_, fv_, uc_, vc_, ph = _camera(
+        features, height, pitch, fu, fv, uc, vc, plane_heights, tuple(features.shape[2:])
+    )
+    if ph.dim() == 2 and ph.shape[1] == 0:
+        raise ValueError("plane_heights must hold at least one plane height, got an empty group")
+    X, Y, w = _project(_ihb(h, th, fu_, fv_, uc_, vc_, ph, size), size)
+    return _sample(features, X, Y, w, cdt)
+
+
+def image_warp(
+    bev_maps: Tensor,
+    height: ArgLike,
+    pitch: ArgLike,
+    fu: ArgLike,
+    fv: ArgLike,
+    uc: ArgLike | None = None,
+    vc: ArgLike | None = None,
+    plane_height: float = 0.0,
+    image_size: tuple[int, int] | None = None,
+) -> Tensor:
+    r"""Back-project BEV maps onto the image view (BEV → image, paper Fig. 1, 7): the inverse warp.
+
+    Every image pixel ``(u, v)`` is mapped by :math:`{}_B H_I = {}_I H_B^{-1}` (closed form,
+    :func:`sdca_geom.bev_from_image`) to the BEV pixel of the point where its ray meets the plane
+    ``z = h0``, and ``bev_maps`` is read there bilinearly (zero padding). It is **zero** where the ray
+    does not meet the plane in front of the camera (above the horizon for planes below the camera).
+
+    Args:
+        bev_maps: ``(B, C, H_B, W_B)`` BEV maps (heatmaps, risk maps, features), floating.
+        height, pitch, fu, fv: the camera; intrinsics in pixels of the **output image**.
+        uc, vc: principal point; default ``W / 2``, ``H / 2`` of ``image_size``.
+        plane_height: ``h0`` in metres (a number); must differ from the camera height.
+        image_size: ``(H, W)`` of the output; default ``(H_B, W_B)``.
+
+    Returns:
+        ``(B, C, H, W)`` with channels-last strides, in the dtype of ``bev_maps``.
+
+    Raises:
+        ValueError: as :func:`bev_warp`, and for a plane at the camera height.
+    """
+    bev_maps = _check_features(bev_maps, "bev_maps")
+    bsize = (bev_maps.shape[2], bev_maps.shape[3])
+    isize = bsize if image_size is None else bev_size_tuple(image_size, name="image_size")
+    if not isinstance(plane_height, int | float) or isinstance(plane_height, bool):
+        raise TypeError(f"plane_height must be a number, got {type(plane_height).__name__}")
+    cdt, h, th, fu_, fv_, uc_, vc_, ph = _camera(
+        bev_maps, height, pitch, fu, fv, uc, vc, (float(plane_height),), isize
+    )
+    hp = h.unsqueeze(-1) - ph
+    if not bool((hp != 0).all()):
+        raise ValueError(
+            "plane_height must differ from the camera height: a plane through the camera centre is seen "
+            "as a line and has no image of its own"
+        )
+    c = lambda t: t.unsqueeze(-1)
+    Hm = _h._BHI(c(h), hp, c(torch.cos(th)), c(torch.sin(th)), c(fu_), c(fv_), c(uc_), c(vc_), bsize)
+    # The third coordinate of _B H_I (u, v, 1) is 1 / depth: positive exactly where the ray meets the
+    # plane in front of the camera.
+    X, Y, w = _project(Hm, isize)
+    return _sample(bev_maps, X, Y, w, cdt)[:, 0]
+
+
+def bev_roi_mask(
+    height: ArgLike,
+    pitch: ArgLike,
+    fu: ArgLike,
+    fv: ArgLike,
+    uc: ArgLike,
+    vc: ArgLike,
+    image_size: tuple[int, int],
+    bev_size: tuple[int, int],
+    plane_height: float = 0.0,
+    min_depth: float = 1e-2,
+) -> tuple[Tensor, list[Tensor]]:
+    r"""The BEV pixels seen by the image, and the image-view outline of the BEV region (paper Fig. 3).
+
+    A BEV pixel is *seen* when its point on the plane ``z = h0`` is in front of the camera
+    (depth ``> 0``) and projects into the image's pixel-centre rectangle ``[0, W-1] × [0, H-1]``, i.e.
+    where :func:`bev_warp` interpolates between image pixels without reading the zero padding.
+
+    The outline is the image of the BEV rectangle ``[0, W_B-1] × [0, H_B-1]`` (pixel centres), the
+    "red perspective box" of the paper, clipped to the part at least ``min_depth`` metres in front of
+    the camera (where a head plane lies partly behind it); it is not clipped to the image.
+
+    Args:
+        height, pitch, fu, fv, uc, vc: the camera, intrinsics in pixels of the image of ``image_size``;
+            checked as in :func:`sdca_geom.image_from_bev` (pitch in ``[PITCH_MIN, π/2]``, height ``> 0``).
+        image_size: ``(H, W)``. bev_size: ``(H_B, W_B)``.
+        plane_height: ``h0`` in metres (a number).
+        min_depth: depth in metres at which the outline is clipped, ``> 0``.
+
+    Returns:
+        ``(mask, outlines)``: ``mask`` ``(B, H_B, W_B)`` bool; ``outlines`` a list of ``B`` tensors
+        ``(K, 2)`` of image ``(u, v)`` polygon vertices in order, ``K`` in ``{0, 3, 4, 5}`` (``0``: no
+        part of the region is in front of the camera).
+
+    Example:
+        >>> mask, outline = bev_roi_mask(8.0, 0.6, 450.0, 450.0, 256.0, 192.0, (384, 512), (96, 128))
+        >>> mask.shape, outline[0].shape
+        (torch.Size([1, 96, 128]), torch.Size([4, 2]))
+    """
+    isize = bev_size_tuple(image_size, name="image_size")
+    bsize = bev_size_tuple(bev_size)
+    if not isinstance(plane_height, int | float) or isinstance(plane_height, bool):
+        raise TypeError(f"plane_height must be a number, got {type(plane_height).__name__}")
+    if not (isinstance(min_depth, int | float) and math.isfinite(min_depth) and min_depth > 0):
+        raise ValueError(f"min_depth must be a positive finite number, got {min_depth!r}")
+    Hm = _h.image_from_bev(height, pitch, fu, fv, uc, vc, bsize, float(plane_height))
+    H, W = isize
+    X, Y, w = _project(Hm, bsize)
+    front = w > 0
+    w_safe = torch.where(front, w, torch.ones_like(w))
+    u, v = X / w_safe, Y / w_safe
+    mask = front & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    outlines = [_outline(Hm[b], bsize, float(min_depth)) for b in range(Hm.shape[0])]
+    return mask, outlines
+
+
+def _outline(Hm: Tensor, bev_size: tuple[int, int], min_depth: float) -> Tensor:
+    """Image of the BEV rectangle clipped to the half-plane ``depth ≥ min_depth`` (Sutherland-Hodgman)."""
+    Hb, Wb = bev_size
+    corners = Hm.new_tensor([[0.0, 0.0], [Wb - 1.0, 0.0], [Wb - 1.0, Hb - 1.0], [0.0, Hb - 1.0]])
+    depth = lambda p: float(Hm[2, 0] * p[0] + Hm[2, 1] * p[1] + Hm[2, 2])
+    kept: list[Tensor] = []
+    for i in range(4):
+        p, q = corners[i], corners[(i + 1) % 4]
+        dp, dq = depth(p) - min_depth, depth(q) - min_depth
+        if dp >= 0:
+            kept.append(p)
+        if (dp >= 0) != (dq >= 0):
+            kept.append(p + (q - p) * (dp / (dp - dq)))
+    if not kept:
+        return Hm.new_zeros(0, 2)
+    pts = torch.stack(kept)
+    hom = torch.cat([pts, pts.new_ones(len(pts), 1)], 1) @ Hm.T
+    return hom[:, :2] / hom[:, 2:]
+
+
+# --------------------------------------------------------------------------------------------------
+# Modules.
+# --------------------------------------------------------------------------------------------------
+
+
+def _check_camera_arg(camera: object) -> GroundCamera:
+    if not isinstance(camera, GroundCamera):
+        raise TypeError(f"camera must be a sdca_geom.GroundCamera, got {type(camera).__name__}")
+    return camera
+
+
+class BEVTransform(nn.Module):
+    r"""BEV-Transform of one plane (paper §4.2): ``(B, C, H, W)`` features → ``(B, C, H_B, W_B)``.
+
+    Args:
+        plane_height: ``h0`` in metres (0: the ground, for the feet features).
+        bev_size: ``(H_B, W_B)``; default the feature map's size.
+
+    Forward: ``(features, camera)`` with ``camera`` a :class:`sdca_geom.GroundCamera` whose intrinsics
+    are in pixels of ``features`` (e.g. ``camera.scaled(1 / 8)`` for a stride-8 map). See
+    :func:`bev_warp`.
+
+    Example:
+        >>> cam = GroundCamera.from_fov(8.0, 0.6, (384, 512)).scaled(1 / 8)
+        >>> BEVTransform()(torch.randn(1, 8, 48, 64), cam).shape
+        torch.Size([1, 8, 48, 64])
+    """
+
+    def __init__(self, plane_height: float = 0.0, bev_size: Sequence[int] | None = None) -> None:
+        super().__init__()
+        if not isinstance(plane_height, int | float) or isinstance(plane_height, bool):
+            raise TypeError(f"plane_height must be a number, got {type(plane_height).__name__}")
+        if not math.isfinite(plane_height):
+            raise ValueError(f"plane_height must be finite, got {plane_height!r}")
+        self.plane_height = float(plane_height)
+        self.bev_size = None if bev_size is None else bev_size_tuple(tuple(bev_size))
+
+    def forward(self, features: Tensor, camera: GroundCamera) -> Tensor:
+        cam = _check_camera_arg(camera)
+        return bev_warp(
+            features, *cam.as_tuple(), plane_heights=(self.plane_height,), bev_size=self.bev_size
+        )[:, 0]
+
+    def extra_repr(self) -> str:
+        return f"plane_height={self.plane_height}, bev_size={self.bev_size}"
+
+
+class GroupBEVTransform(nn.Module):
+    r"""Group BEV-Transform (paper §4.3): one feature map warped onto ``M`` planes.
+
+    ``(B, C, H, W)`` → ``(B, M, C, H_B, W_B)``. The spatial-attention fusion of the group belongs to the
+    model, not here.
+
+    Args:
+        plane_heights: the plane heights in metres; default the paper's head planes 1.1, ..., 1.8 m.
+        bev_size: ``(H_B, W_B)``; default the feature map's size.
+
+    Example:
+        >>> cam = GroundCamera.from_fov(8.0, 0.6, (384, 512)).scaled(1 / 8)
+        >>> GroupBEVTransform()(torch.randn(1, 8, 48, 64), cam).shape
+        torch.Size([1, 8, 8, 48, 64])
+    """
+
+    def __init__(
+        self, plane_heights: Sequence[float] = HEAD_PLANE_HEIGHTS, bev_size: Sequence[int] | None = None
+    ) -> None:
+        super().__init__()
+        if isinstance(plane_heights, Tensor):
+            plane_heights = plane_heights.detach().cpu().tolist()
+        if isinstance(plane_heights, str) or not isinstance(plane_heights, Sequence):
+            raise TypeError(f"plane_heights must be a sequence of numbers, got {plane_heights!r}")
+        if len(plane_heights) == 0:
+            raise ValueError("plane_heights must hold at least one plane height, got an empty group")
+        if not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in plane_heights
+        ):
+            raise ValueError(f"plane_heights must be finite numbers, got {plane_heights!r}")
+        self.plane_heights = tuple(float(v) for v in plane_heights)
+        self.bev_size = None if bev_size is None else bev_size_tuple(tuple(bev_size))
+
+    def forward(self, features: Tensor, camera: GroundCamera) -> Tensor:
+        cam = _check_camera_arg(camera)
+        return bev_warp(features, *cam.as_tuple(), plane_heights=self.plane_heights, bev_size=self.bev_size)
+
+    def extra_repr(self) -> str:
+        return f"plane_heights={self.plane_heights}, bev_size={self.bev_size}"

@@ -1,0 +1,550 @@
+"""Tests of sdca_geom.warp: bev_warp, warp_homography, image_warp, bev_roi_mask and the modules.
+
+References are independent of the code under test: the plain ``grid_sample`` path (grid built from the
+public ``image_from_bev``), a numpy pinhole camera with explicit bilinear loops (``reference.py``),
+Kornia's ``warp_perspective`` and exact properties (bilinear interpolation reproduces affine maps).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torch.autograd import gradcheck
+
+import sdca_geom as g
+from sdca_geom import warp as W_
+
+from . import reference as ref
+
+DEG = math.pi / 180
+f64 = torch.float64
+
+
+# ------------------------------------------------------------------------------------------------
+# References.
+# ------------------------------------------------------------------------------------------------
+
+
+def grid_sample_warp(features, Hm, dsize):
+    """The plain path: homogeneous grid from ``Hm`` (B, M, 3, 3), mask depth <= 0, grid_sample."""
+    B, C, H, W = features.shape
+    M = Hm.shape[1]
+    Hd, Wd = dsize
+    dt = features.dtype
+    ys, xs = torch.meshgrid(torch.arange(Hd, dtype=dt), torch.arange(Wd, dtype=dt), indexing="ij")
+    pts = torch.stack([xs, ys, torch.ones_like(xs)], -1)
+    hom = torch.einsum("bmij,hwj->bmhwi", Hm.to(dt), pts)
+    behind = hom[..., 2] <= 0
+    w = torch.where(behind, torch.ones_like(hom[..., 2]), hom[..., 2])
+    gx = 2 * (hom[..., 0] / w) / (W - 1) - 1
+    gy = 2 * (hom[..., 1] / w) / (H - 1) - 1
+    # -10 (normalised) is far outside: all four taps read the zero padding.
+    gx = torch.where(behind, torch.full_like(gx, -10.0), gx).clamp(-10, 10)
+    gy = torch.where(behind, torch.full_like(gy, -10.0), gy).clamp(-10, 10)
+    grid = torch.stack([gx, gy], -1).reshape(B, M * Hd, Wd, 2)
+    out = F.grid_sample(features, grid, align_corners=True, padding_mode="zeros")
+    return out.reshape(B, C, M, Hd, Wd).permute(0, 2, 1, 3, 4)
+
+
+def reference_bev_warp(features, h, th, fu, fv, uc, vc, planes, bev_size):
+    Hm = g.image_from_bev(h, th, fu, fv, uc, vc, bev_size, planes)
+    return grid_sample_warp(features, Hm, bev_size)
+
+
+def bilinear_np(img, u, v):
+    """Zero-padded bilinear read of img (C, H, W) at one point, explicit corners."""
+    C, H, W = img.shape
+    u0, v0 = math.floor(u), math.floor(v)
+    out = np.zeros(C)
+    for dv in (0, 1):
+        for du in (0, 1):
+            uu, vv = u0 + du, v0 + dv
+            wt = (1 - abs(u - uu)) * (1 - abs(v - vv))
+            if 0 <= uu < W and 0 <= vv < H:
+                out += wt * img[:, vv, uu]
+    return out
+
+
+def _cam(B=3, seed=0, dtype=f64, scale=1 / 8):
+    """CityUHK-X-like cameras for a stride-8 48x64 map of a 384x512 image."""
+    gen = torch.Generator().manual_seed(seed)
+    r = lambda lo, hi: lo + (hi - lo) * torch.rand(B, generator=gen, dtype=dtype)
+    fu = r(400.0, 560.0) * scale
+    return dict(height=r(2.2, 16.0), pitch=r(10 * DEG, 65 * DEG), fu=fu, fv=fu * r(0.95, 1.05))
+
+
+# ------------------------------------------------------------------------------------------------
+# bev_warp.
+# ------------------------------------------------------------------------------------------------
+
+
+class TestBevWarp:
+    def test_smoke_shapes_and_layout(self):
+        f = torch.randn(2, 5, 12, 16)
+        cam = _cam(2, dtype=torch.float32, scale=1 / 32)
+        out = g.bev_warp(f, **cam, plane_heights=(0.0, 1.1, 1.8))
+        assert out.shape == (2, 3, 5, 12, 16) and out.dtype == torch.float32
+        # Documented layout: channels innermost; B * M merges into a channels-last 4-D view.
+        assert out.stride(2) == 1
+        assert out.reshape(6, 5, 12, 16).is_contiguous(memory_format=torch.channels_last)
+        assert g.bev_warp(f, **cam, bev_size=(7, 9)).shape == (2, 1, 5, 7, 9)
+        assert g.bev_warp(f, **cam, plane_heights=0.5).shape == (2, 1, 5, 12, 16)
+        per_image = torch.tensor([[0.0, 1.0], [0.5, 1.5]])
+        assert g.bev_warp(f, **cam, plane_heights=per_image).shape == (2, 2, 5, 12, 16)
+
+    @settings(max_examples=30, deadline=None)
+    @given(
+        st.floats(0.5, 50.0),
+        st.floats(1 * DEG, 90 * DEG),
+        st.floats(20.0, 150.0),
+        st.floats(0.8, 1.25),
+        st.floats(-6.0, 6.0),
+        st.floats(-6.0, 6.0),
+        st.lists(st.floats(0.0, 3.0), min_size=1, max_size=4),
+        st.tuples(st.integers(1, 30), st.integers(1, 30)),
+        st.integers(0, 2**31 - 1),
+    )
+    def test_matches_grid_sample_float64(self, h, th, fu, ratio, duc, dvc, planes, bev, seed):
+        # Poses over the CityUHK-X range and beyond (nadir, grazing), planes above the camera included.
+        f = torch.randn(2, 3, 18, 24, dtype=f64, generator=torch.Generator().manual_seed(seed))
+        args = (torch.tensor([h, 0.7 * h + 0.3], dtype=f64), torch.tensor([th, 0.5], dtype=f64))
+        cam = (*args, fu, fu * ratio, 12.0 + duc, 9.0 + dvc)
+        out = g.bev_warp(f, *cam, plane_heights=planes, bev_size=bev)
+        expect = reference_bev_warp(f, *cam, planes, bev)
+        torch.testing.assert_close(out, expect, rtol=0, atol=1e-10)
+
+    @pytest.mark.parametrize("bev", [(48, 64), (30, 50), (64, 48)])
+    def test_matches_reference_float32(self, bev):
+        # float32 features and pose against the reference evaluated exactly (float64) on the same values:
+        # within 1e-5. The float32 grid_sample path itself is off by up to ~1e-4 (float32 coordinates).
+        gen = torch.Generator().manual_seed(1)
+        f = torch.randn(3, 8, 48, 64, generator=gen)
+        cam = _cam(3, seed=2, dtype=torch.float32)
+        planes = [*g.HEAD_PLANE_HEIGHTS, 0.0]
+        out = g.bev_warp(f, **cam, plane_heights=planes, bev_size=bev)
+        c64 = [cam[k].double() for k in ("height", "pitch", "fu", "fv")]
+        expect = reference_bev_warp(f.double(), *c64, 32.0, 24.0, planes, bev)
+        assert out.dtype == torch.float32
+        torch.testing.assert_close(out.double(), expect, rtol=0, atol=1e-5)
+        assert (expect != 0).any() and (expect == 0).any()
+
+    def test_matches_pinhole_brute_force(self):
+        # Fully independent chain: BEV pixel -> world (x, y, h0) -> numpy pinhole -> explicit bilinear.
+        rng = np.random.default_rng(3)
+        f = torch.from_numpy(rng.standard_normal((1, 2, 10, 13)))
+        h, th, fu, fv, uc, vc = 6.0, 0.55, 11.0, 12.0, 6.5, 5.0
+        bev = (8, 9)
+        planes = [0.0, 1.7, 6.0, 7.5]  # the last two: at and above the camera
+        out = g.bev_warp(f, h, th, fu, fv, uc, vc, plane_heights=planes, bev_size=bev)[0].numpy()
+        ub, vb = np.meshgrid(np.arange(bev[1]), np.arange(bev[0]))
+        uvb = np.stack([ub.ravel(), vb.ravel()], 1).astype(float)
+        xy, _ = ref.bev_to_world(uvb, h, th, fv, vc, bev)
+        for m, h0 in enumerate(planes):
+            uv, depth = ref.project(np.concatenate([xy, np.full((len(xy), 1), h0)], 1), h, th, fu, fv, uc, vc)
+            for k in range(len(uvb)):
+                e = bilinear_np(f[0].numpy(), *uv[k]) if depth[k] > 1e-9 else np.zeros(2)
+                np.testing.assert_allclose(out[m, :, int(uvb[k, 1]), int(uvb[k, 0])], e, atol=1e-10)
+        assert np.abs(out[0]).max() > 0
+
+    def test_matches_kornia_warp_perspective_away_from_borders(self):
+        from kornia.geometry.transform import warp_perspective
+
+        f = torch.randn(2, 3, 48, 64, dtype=f64)
+        cam = _cam(2, seed=4)
+        bev = (48, 64)
+        out = g.bev_warp(f, **cam, plane_heights=(0.0, 1.5), bev_size=bev)
+        Hm = g.image_from_bev(*cam.values(), 32.0, 24.0, bev, [0.0, 1.5])
+        interior = 0
+        for m in range(2):
+            # warp_perspective takes the source(image)->destination(BEV) map and inverts it itself.
+            kw = warp_perspective(f, torch.linalg.inv(Hm[:, m]), bev, align_corners=True)
+            ys, xs = torch.meshgrid(
+                torch.arange(48.0, dtype=f64), torch.arange(64.0, dtype=f64), indexing="ij"
+            )
+            hom = torch.einsum("bij,hwj->bhwi", Hm[:, m], torch.stack([xs, ys, torch.ones_like(xs)], -1))
+            u, v = hom[..., 0] / hom[..., 2], hom[..., 1] / hom[..., 2]
+            keep = (hom[..., 2] > 0) & (u > 1) & (u < 62) & (v > 1) & (v < 46)
+            keep = keep.unsqueeze(1).expand_as(kw)
+            interior += int(keep.sum())
+            torch.testing.assert_close(out[:, m][keep], kw[keep], rtol=0, atol=1e-9)
+        assert interior > 1000
+
+    def test_zero_where_not_in_front(self):
+        # A steep camera at 2 m sees the ground behind its foot at the image bottom, so on planes at
+        # 1.9 m, 2 m (through the camera) and 3 m (above it) part of the BEV grid lies behind the camera
+        # (the ground plane is seen).
+        # Ones in: zero wherever the numpy pinhole depth is <= 0, one where all taps are in the image.
+        f = torch.ones(1, 1, 48, 64, dtype=f64)
+        h, th, fu, fv = 2.0, 1.3, 56.0, 56.0
+        planes = [0.0, 1.9, 2.0, 3.0]
+        out = g.bev_warp(f, h, th, fu, fv, plane_heights=planes)[0, :, 0]
+        ub, vb = np.meshgrid(np.arange(64), np.arange(48))
+        uvb = np.stack([ub.ravel(), vb.ravel()], 1).astype(float)
+        xy, _ = ref.bev_to_world(uvb, h, th, fv, 24.0, (48, 64))
+        n_behind = n_seen = 0
+        for m, h0 in enumerate(planes):
+            uv, depth = ref.project(np.concatenate([xy, np.full((len(xy), 1), h0)], 1), h, th, fu, fv, 32, 24)
+            behind = torch.from_numpy(depth.reshape(48, 64) <= 1e-12)
+            seen = (depth > 1e-12) & (uv[:, 0] >= 0) & (uv[:, 0] <= 63) & (uv[:, 1] >= 0) & (uv[:, 1] <= 47)
+            seen = torch.from_numpy(seen.reshape(48, 64))
+            assert (out[m][behind] == 0).all()
+            torch.testing.assert_close(out[m][seen], torch.ones_like(out[m][seen]), rtol=0, atol=1e-12)
+            n_behind += int(behind.sum())
+            n_seen += int(seen.sum())
+        assert n_behind > 100 and n_seen > 100
+        assert torch.isfinite(out).all()
+
+    @pytest.mark.parametrize("planes", [(0.0,), (0.0, 1.2), (1.5, 1.8)])
+    def test_gradcheck(self, planes):
+        gen = torch.Generator().manual_seed(5)
+        f = torch.randn(2, 2, 6, 7, dtype=f64, generator=gen, requires_grad=True)
+        h = torch.tensor([4.0, 6.5], dtype=f64, requires_grad=True)
+        th = torch.tensor([0.7, 0.45], dtype=f64, requires_grad=True)
+        fu = torch.tensor([7.1, 6.3], dtype=f64, requires_grad=True)
+        fv = torch.tensor([6.7, 7.4], dtype=f64, requires_grad=True)
+        fn = lambda f, h, th, fu, fv: g.bev_warp(f, h, th, fu, fv, plane_heights=planes, bev_size=(5, 6))
+        out = fn(f, h, th, fu, fv)
+        assert (out != 0).float().mean() > 0.3  # the check looks at sampled pixels, not zero padding
+        assert gradcheck(fn, (f, h, th, fu, fv), eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
+
+    @pytest.mark.slow
+    def test_gradcheck_full_jacobian(self):
+        f = torch.randn(1, 2, 5, 6, dtype=f64, requires_grad=True)
+        pose = torch.tensor([4.0, 0.7, 6.0, 5.5], dtype=f64, requires_grad=True)
+        fn = lambda f, p: g.bev_warp(
+            f, p[0:1], p[1:2], p[2:3], p[3:4], plane_heights=(0.0, 1.6), bev_size=(4, 5)
+        )
+        assert gradcheck(fn, (f, pose), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+    def test_gradcheck_principal_point_and_plane_heights(self):
+        f = torch.randn(1, 2, 6, 7, dtype=f64)
+        uc = torch.tensor([3.4], dtype=f64, requires_grad=True)
+        vc = torch.tensor([2.9], dtype=f64, requires_grad=True)
+        ph = torch.tensor([0.3, 1.4], dtype=f64, requires_grad=True)
+        fn = lambda uc, vc, ph: g.bev_warp(f, 5.0, 0.6, 6.8, 7.0, uc, vc, plane_heights=ph, bev_size=(5, 6))
+        assert gradcheck(fn, (uc, vc, ph), eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
+
+    def test_gradients_match_grid_sample_path(self):
+        # At a realistic size: every gradient equals autograd through the reference path.
+        gen = torch.Generator().manual_seed(6)
+        f = torch.randn(2, 4, 24, 32, dtype=f64, generator=gen)
+        cam = {k: v / 2 if k in ("fu", "fv") else v for k, v in _cam(2, seed=7).items()}
+        planes = (0.0, 1.3, 1.8)
+        grads = []
+        for fn in (
+            lambda *a: g.bev_warp(*a, plane_heights=planes),
+            lambda *a: reference_bev_warp(*a, 16.0, 12.0, planes, (24, 32)),
+        ):
+            leaves = [t.clone().requires_grad_() for t in (f, *cam.values())]
+            out = fn(*leaves)
+            out.backward(torch.cos(torch.arange(out.numel(), dtype=f64)).view_as(out))
+            grads.append([t.grad for t in leaves])
+        for a, b in zip(*grads, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+
+    @settings(max_examples=40, deadline=None)
+    @given(
+        st.floats(-5.0, 60.0),
+        st.floats(-1.0, 3.5),
+        st.floats(1.0, 200.0),
+        st.lists(st.floats(-1.0, 3.0), min_size=1, max_size=3),
+        st.booleans(),
+    )
+    def test_finite_values_and_gradients_for_any_finite_pose(self, h, th, fu, planes, at_camera):
+        # Predicted poses: pitch beyond [PITCH_MIN, pi/2], heights <= 0, camera at/below head planes.
+        if at_camera:
+            planes = [*planes, h]
+        f = torch.randn(1, 3, 12, 16, dtype=torch.float32, requires_grad=True)
+        leaves = [torch.tensor([v], requires_grad=True) for v in (h, th, fu, fu)]
+        out = g.bev_warp(f, *leaves, plane_heights=planes)
+        out.square().sum().backward()
+        assert torch.isfinite(out).all()
+        for t in (f, *leaves):
+            assert t.grad is not None and torch.isfinite(t.grad).all()
+
+    @pytest.mark.parametrize(
+        ("pitch", "height"), [(0.0, 5.0), (1e-9, 5.0), (math.pi / 2, 5.0), (1.0, 0.0), (1.0, 1.8)]
+    )
+    def test_finite_at_the_edges_of_the_domain(self, pitch, height):
+        f = torch.randn(1, 2, 12, 16, dtype=f64, requires_grad=True)
+        h = torch.tensor([height], dtype=f64, requires_grad=True)
+        th = torch.tensor([pitch], dtype=f64, requires_grad=True)
+        out = g.bev_warp(f, h, th, 14.0, 14.0, plane_heights=g.HEAD_PLANE_HEIGHTS)
+        out.sum().backward()
+        assert torch.isfinite(out).all() and torch.isfinite(f.grad).all()
+        assert torch.isfinite(h.grad).all() and torch.isfinite(th.grad).all()
+
+    def test_documented_clamping(self):
+        f = torch.randn(1, 2, 12, 16, dtype=f64)
+        warp = lambda h, th: g.bev_warp(f, h, th, 14.0, 14.0, plane_heights=(0.0, 1.0))
+        torch.testing.assert_close(warp(5.0, -0.3), warp(5.0, g.PITCH_MIN), rtol=0, atol=0)
+        torch.testing.assert_close(warp(5.0, 2.0), warp(5.0, math.pi / 2), rtol=0, atol=0)
+        torch.testing.assert_close(warp(-2.0, 0.6), warp(g.HEIGHT_MIN, 0.6), rtol=0, atol=0)
+        th = torch.tensor([-0.3], dtype=f64, requires_grad=True)
+        g.bev_warp(f, 5.0, th, 14.0, 14.0).sum().backward()
+        assert th.grad.item() == 0.0  # clamped: no gradient, as torch.clamp
+
+    def test_channels_last_and_noncontiguous_input(self):
+        f = torch.randn(2, 6, 12, 16)
+        cam = _cam(2, dtype=torch.float32, scale=1 / 32)
+        base = g.bev_warp(f, **cam, plane_heights=(0.0, 1.6))
+        cl = g.bev_warp(f.contiguous(memory_format=torch.channels_last), **cam, plane_heights=(0.0, 1.6))
+        sliced = g.bev_warp(torch.randn(2, 12, 12, 16)[:, ::2] * 0 + f, **cam, plane_heights=(0.0, 1.6))
+        assert torch.equal(base, cl) and torch.equal(base, sliced)
+
+    def test_half_precision_features(self):
+        f = torch.randn(1, 4, 12, 16)
+        cam = _cam(1, dtype=torch.float32, scale=1 / 32)
+        out = g.bev_warp(f.to(torch.bfloat16), **cam, plane_heights=(0.0, 1.5))
+        assert out.dtype == torch.bfloat16
+        expect = g.bev_warp(f, **cam, plane_heights=(0.0, 1.5))
+        torch.testing.assert_close(out.float(), expect, atol=5e-2, rtol=2e-2)
+
+    def test_exceptions(self):
+        f = torch.randn(2, 3, 12, 16)
+        cam = _cam(2, dtype=torch.float32, scale=1 / 32)
+        with pytest.raises(ValueError, match="features"):
+            g.bev_warp(f[0], **cam)
+        with pytest.raises(TypeError, match="features"):
+            g.bev_warp(torch.ones(2, 3, 12, 16, dtype=torch.int64), **cam)
+        with pytest.raises(TypeError, match="features"):
+            g.bev_warp(f.numpy(), **cam)
+        with pytest.raises(ValueError, match="batch size"):
+            g.bev_warp(torch.randn(3, 3, 12, 16), **cam)
+        with pytest.raises(ValueError, match="plane_heights"):
+            g.bev_warp(f, **cam, plane_heights=())
+        with pytest.raises(ValueError, match="plane_heights"):
+            g.bev_warp(f, **cam, plane_heights=torch.zeros(2, 0))
+        for bad in [(0, 4), (4.0, 4), (4,), (1, 2, 3), "ab", (-1, 5)]:
+            with pytest.raises(ValueError, match="bev_size"):
+                g.bev_warp(f, **cam, bev_size=bad)
+        with pytest.raises(TypeError, match="dtype"):
+            g.bev_warp(f.double(), **cam)
+        with pytest.raises(ValueError, match="height"):
+            g.bev_warp(f, float("nan"), 0.5, 10.0, 10.0)
+        with pytest.raises(ValueError, match="fu"):
+            g.bev_warp(f, 5.0, 0.5, -10.0, 10.0)
+        with pytest.raises(ValueError, match="plane_heights"):
+            g.bev_warp(f, 5.0, 0.5, 10.0, 10.0, plane_heights=(0.0, float("inf")))
+
+
+# ------------------------------------------------------------------------------------------------
+# warp_homography (the general path).
+# ------------------------------------------------------------------------------------------------
+
+
+class TestWarpHomography:
+    def test_identity_and_shift(self):
+        x = torch.randn(2, 3, 7, 9, dtype=f64)
+        eye = torch.eye(3, dtype=f64).expand(2, 3, 3)
+        assert torch.equal(g.warp_homography(x, eye, (7, 9)), x)
+        shift = eye.clone()
+        shift[:, 0, 2] = 2.0  # destination (x, y) reads source (x + 2, y)
+        out = g.warp_homography(x, shift, (7, 9))
+        assert torch.equal(out[..., :-2], x[..., 2:]) and (out[..., -2:] == 0).all()
+
+    @settings(max_examples=25, deadline=None)
+    @given(st.integers(0, 2**31 - 1), st.tuples(st.integers(1, 20), st.integers(1, 20)))
+    def test_matches_grid_sample_for_arbitrary_homographies(self, seed, dsize):
+        gen = torch.Generator().manual_seed(seed)
+        x = torch.randn(2, 3, 11, 13, dtype=f64, generator=gen)
+        Hm = torch.eye(3, dtype=f64) * torch.tensor([1.0, 1.0, 5.0], dtype=f64)
+        Hm = Hm + 0.8 * torch.randn(2, 3, 3, 3, dtype=f64, generator=gen)
+        Hm[..., 2, :2] *= 0.1  # mild perspective; some pixels still go behind (w <= 0)
+        out = g.warp_homography(x, Hm, dsize)
+        torch.testing.assert_close(out, grid_sample_warp(x, Hm, dsize), rtol=0, atol=1e-10)
+
+    def test_min_depth(self):
+        x = torch.ones(1, 1, 5, 5, dtype=f64)
+        Hm = torch.eye(3, dtype=f64)[None].clone()
+        Hm[0, 2, 1] = 1.0  # w = y + 1: rows y read at depth y + 1
+        out = g.warp_homography(x, Hm, (5, 5), min_depth=2.5)[0, 0]
+        assert (out[:2] == 0).all() and (out[2:, 0] == 1).all()
+
+    def test_gradcheck(self):
+        x = torch.randn(1, 2, 6, 7, dtype=f64, requires_grad=True)
+        Hm = (torch.eye(3, dtype=f64) + 0.05 * torch.randn(1, 2, 3, 3, dtype=f64)).requires_grad_()
+        fn = lambda x, Hm: g.warp_homography(x, Hm, (5, 6))
+        assert gradcheck(fn, (x, Hm), eps=1e-6, atol=1e-6, fast_mode=True)
+
+    def test_exceptions(self):
+        x = torch.randn(2, 3, 7, 9)
+        eye = torch.eye(3).expand(2, 3, 3)
+        with pytest.raises(ValueError, match="homography"):
+            g.warp_homography(x, torch.eye(3), (7, 9))
+        with pytest.raises(ValueError, match="batch size"):
+            g.warp_homography(x, torch.eye(3).expand(3, 3, 3), (7, 9))
+        with pytest.raises(TypeError, match="dtype"):
+            g.warp_homography(x, eye.double(), (7, 9))
+        with pytest.raises(ValueError, match="dsize"):
+            g.warp_homography(x, eye, (0, 9))
+        with pytest.raises(ValueError, match="homography"):
+            g.warp_homography(x, eye.unsqueeze(1)[:, :0], (7, 9))
+        bad = eye.clone()
+        bad[0, 0, 0] = float("nan")
+        with pytest.raises(ValueError, match="homography"):
+            g.warp_homography(x, bad, (7, 9))
+
+
+# ------------------------------------------------------------------------------------------------
+# image_warp (BEV -> image).
+# ------------------------------------------------------------------------------------------------
+
+
+class TestImageWarp:
+    def test_reproduces_affine_bev_maps_exactly(self):
+        # Bilinear interpolation reproduces an affine map a + b u^B + c v^B exactly, so each image pixel
+        # must receive that map evaluated at its BEV point, computed here with the numpy pinhole rays.
+        h, th, fu, fv, uc, vc, h0 = 7.0, 0.25, 60.0, 62.0, 32.0, 24.0, 0.8  # horizon at row 8.2
+        bev = (40, 56)
+        vb, ub = torch.meshgrid(torch.arange(40.0, dtype=f64), torch.arange(56.0, dtype=f64), indexing="ij")
+        maps = torch.stack([1.0 + 0.3 * ub - 0.2 * vb, -2.0 + 0.05 * ub + 0.7 * vb])[None]
+        out = g.image_warp(maps, h, th, fu, fv, uc, vc, plane_height=h0, image_size=(48, 64))[0]
+        iv, iu = np.meshgrid(np.arange(48.0), np.arange(64.0), indexing="ij")
+        xy, t = ref.backproject_to_plane(np.stack([iu.ravel(), iv.ravel()], 1), h, th, fu, fv, uc, vc, h0)
+        s = (2 * vc / bev[0]) * h / (math.sin(th) * (vc * math.cos(th) + fv * math.sin(th)))
+        ubp = bev[1] / 2 - xy[:, 1] / s
+        vbp = bev[0] / 2 - (xy[:, 0] - h / math.tan(th)) / s
+        inside = (t > 0) & (ubp >= 0) & (ubp <= bev[1] - 1) & (vbp >= 0) & (vbp <= bev[0] - 1)
+        expect = np.stack([1.0 + 0.3 * ubp - 0.2 * vbp, -2.0 + 0.05 * ubp + 0.7 * vbp])
+        got = out.reshape(2, -1).numpy()
+        assert inside.sum() > 500
+        np.testing.assert_allclose(got[:, inside], expect[:, inside], atol=1e-9)
+        # Above the horizon (rays that miss the plane) the picture is zero.
+        assert (got[:, t <= 0] == 0).all() and (t <= 0).any()
+
+    def test_shape_defaults_and_exceptions(self):
+        maps = torch.rand(2, 3, 24, 32)
+        out = g.image_warp(maps, torch.tensor([5.0, 9.0]), 0.6, 30.0, 30.0)
+        assert out.shape == (2, 3, 24, 32) and torch.isfinite(out).all()
+        assert g.image_warp(maps, 5.0, 0.6, 30.0, 30.0, image_size=(12, 20)).shape == (2, 3, 12, 20)
+        with pytest.raises(ValueError, match="plane_height"):
+            g.image_warp(maps, 5.0, 0.6, 30.0, 30.0, plane_height=5.0)
+        with pytest.raises(ValueError, match="image_size"):
+            g.image_warp(maps, 5.0, 0.6, 30.0, 30.0, image_size=(0, 3))
+        with pytest.raises(ValueError, match="bev_maps"):
+            g.image_warp(maps[0], 5.0, 0.6, 30.0, 30.0)
+
+    def test_gradcheck(self):
+        maps = torch.rand(1, 2, 6, 7, dtype=f64, requires_grad=True)
+        h = torch.tensor([4.0], dtype=f64, requires_grad=True)
+        th = torch.tensor([0.6], dtype=f64, requires_grad=True)
+        fn = lambda m, h, th: g.image_warp(m, h, th, 6.5, 6.5, image_size=(6, 7))
+        assert gradcheck(fn, (maps, h, th), eps=1e-6, atol=1e-6, fast_mode=True)
+
+
+# ------------------------------------------------------------------------------------------------
+# bev_roi_mask.
+# ------------------------------------------------------------------------------------------------
+
+
+class TestBevRoiMask:
+    @pytest.mark.parametrize("h0", [0.0, 1.7])
+    def test_mask_matches_point_map_and_warp_of_ones(self, h0):
+        cam = _cam(2, seed=8, scale=1.0)
+        uc, vc, isize, bev = 256.0, 192.0, (384, 512), (48, 64)
+        mask, _ = g.bev_roi_mask(*cam.values(), uc, vc, isize, bev, plane_height=h0)
+        vb, ub = torch.meshgrid(torch.arange(48.0, dtype=f64), torch.arange(64.0, dtype=f64), indexing="ij")
+        pts = torch.stack([ub, vb], -1).reshape(1, -1, 2).expand(2, -1, -1)
+        uv, front = g.bev_to_image(pts, *cam.values(), uc, vc, bev, plane_height=h0)
+        inside = front & (uv[..., 0] >= 0) & (uv[..., 0] <= 511) & (uv[..., 1] >= 0) & (uv[..., 1] <= 383)
+        assert torch.equal(mask.reshape(2, -1), inside)
+        assert mask.any() and not mask.all()
+        # Seen pixels are exactly those where the warp reads no zero padding.
+        ones = torch.ones(2, 1, *isize, dtype=f64)
+        warped = g.bev_warp(ones, *cam.values(), uc, vc, plane_heights=(h0,), bev_size=bev)[:, 0, 0]
+        assert torch.equal(mask, warped > 1 - 1e-9)
+
+    def test_outline_is_the_image_of_the_bev_rectangle(self):
+        cam = _cam(1, seed=9, scale=1.0)
+        bev = (48, 64)
+        _, outlines = g.bev_roi_mask(*cam.values(), 256.0, 192.0, (384, 512), bev)
+        corners = torch.tensor([[[0.0, 0.0], [63.0, 0.0], [63.0, 47.0], [0.0, 47.0]]], dtype=f64)
+        uv, front = g.bev_to_image(corners, *cam.values(), 256.0, 192.0, bev)
+        assert front.all()
+        torch.testing.assert_close(outlines[0], uv[0], rtol=0, atol=1e-9)
+
+    def test_outline_clipped_where_the_plane_is_behind_the_camera(self):
+        # A steep camera whose bottom BEV rows lie behind its foot: on a plane just below the camera
+        # the near part of the BEV rectangle is behind it; the outline keeps the part in front.
+        h, th = torch.tensor([2.0], dtype=f64), torch.tensor([85 * DEG], dtype=f64)
+        fu, fv, uc, vc = 300.0, 300.0, 256.0, 192.0
+        bev = (48, 64)
+        _, outlines = g.bev_roi_mask(h, th, fu, fv, uc, vc, (384, 512), bev, plane_height=1.95)
+        poly = outlines[0]
+        assert poly.shape[0] in (3, 4, 5) and torch.isfinite(poly).all()
+        # Every vertex maps back to a BEV point in front of the camera, on the rectangle's boundary.
+        Hbi = g.bev_from_image(h, th, fu, fv, uc, vc, bev, 1.95)[0]
+        hom = torch.cat([poly, torch.ones(len(poly), 1, dtype=poly.dtype)], 1) @ Hbi.T
+        assert (hom[:, 2] > 0).all()
+        uvb = hom[:, :2] / hom[:, 2:]
+        on_edge = (
+            (uvb[:, 0].abs() < 1e-6)
+            | ((uvb[:, 0] - 63).abs() < 1e-6)
+            | (uvb[:, 1].abs() < 1e-6)
+            | ((uvb[:, 1] - 47).abs() < 1e-6)
+        )
+        tol = 1e-6
+        in_rect = (uvb[:, 0] > -tol) & (uvb[:, 0] < 63 + tol) & (uvb[:, 1] > -tol) & (uvb[:, 1] < 47 + tol)
+        assert on_edge.all() and in_rect.all()
+        Hib = g.image_from_bev(h, th, fu, fv, uc, vc, bev, 1.95)[0]
+        depth_corners = Hib[2, 1] * torch.tensor([0.0, 47.0], dtype=f64) + Hib[2, 2]
+        assert (depth_corners > 0).any() and (depth_corners <= 0).any()  # the case is really clipped
+
+    def test_exceptions(self):
+        with pytest.raises(ValueError, match="image_size"):
+            g.bev_roi_mask(5.0, 0.5, 300.0, 300.0, 256.0, 192.0, (384,), (48, 64))
+        with pytest.raises(ValueError, match="min_depth"):
+            g.bev_roi_mask(5.0, 0.5, 300.0, 300.0, 256.0, 192.0, (384, 512), (48, 64), min_depth=0.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Modules.
+# ------------------------------------------------------------------------------------------------
+
+
+class TestModules:
+    def test_bev_transform_equals_function(self):
+        cam = g.GroundCamera.from_fov([6.0, 9.0], [0.5, 0.8], (384, 512)).scaled(1 / 8)
+        f = torch.randn(2, 4, 48, 64)
+        out = g.BEVTransform(plane_height=0.0)(f, cam)
+        assert out.shape == (2, 4, 48, 64)
+        assert torch.equal(out, g.bev_warp(f, *cam.as_tuple())[:, 0])
+        assert g.BEVTransform(bev_size=(20, 30))(f, cam).shape == (2, 4, 20, 30)
+
+    def test_group_transform_defaults_to_the_head_planes(self):
+        assert g.HEAD_PLANE_HEIGHTS == (1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8)
+        cam = g.GroundCamera.from_fov(7.0, 0.6, (384, 512)).scaled(1 / 8)
+        f = torch.randn(1, 4, 48, 64)
+        mod = g.GroupBEVTransform()
+        out = mod(f, cam)
+        assert out.shape == (1, 8, 4, 48, 64)
+        assert torch.equal(out, g.bev_warp(f, *cam.as_tuple(), plane_heights=g.HEAD_PLANE_HEIGHTS))
+        assert len(list(mod.parameters())) == 0 and "1.1" in repr(mod)
+
+    def test_exceptions(self):
+        with pytest.raises(ValueError, match="plane_heights"):
+            g.GroupBEVTransform(plane_heights=())
+        with pytest.raises(ValueError, match="bev_size"):
+            g.BEVTransform(bev_size=(0, 3))
+        with pytest.raises(TypeError, match="camera"):
+            g.BEVTransform()(torch.randn(1, 2, 4, 4), (5.0, 0.5, 3.0, 3.0, 2.0, 2.0))
+
+    def test_gradients_reach_the_camera(self):
+        cam0 = g.GroundCamera.from_fov(7.0, 0.6, (384, 512)).scaled(1 / 8)
+        h = torch.tensor([7.0], requires_grad=True)
+        th = torch.tensor([0.6], requires_grad=True)
+        cam = g.GroundCamera(h, th, *cam0.as_tuple()[2:])
+        g.GroupBEVTransform((0.0, 1.5))(torch.randn(1, 3, 48, 64), cam).square().sum().backward()
+        assert h.grad.abs() > 0 and th.grad.abs() > 0
+
+
+def test_warp_module_all_is_exported():
+    for name in W_.__all__:
+        assert getattr(g, name) is getattr(W_, name)
