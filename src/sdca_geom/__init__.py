@@ -9,7 +9,7 @@ numpy. Conventions: ``docs/geometry.md``.
 
 from ._checks import PITCH_MAX, PITCH_MIN
 from .camera import CITYUHK_FOV_DEG, GroundCamera, focal_from_fov
-from .heatmaps import render_heatmap
+from .heatmaps import BEVPoints, bev_points, heatmap_peaks, render_bev_map, render_heatmap
 from .homography import (
     bev_center,
     bev_from_image,
@@ -21,7 +21,9 @@ from .homography import (
     world_from_bev,
     world_from_image,
 )
+from .metrics import SDCAAccumulator, chamfer_distance, evaluate_sdca, mask_iou
 from .points import bev_to_image, bev_to_world, image_to_bev, image_to_world, world_to_bev, world_to_image
+from .risk import global_risk, individual_risk, risk_map, risk_mask, violating_pairs
 from .warp import (
     HEAD_PLANE_HEIGHTS,
     HEIGHT_MIN,
@@ -41,25 +43,38 @@ __all__ = [
     "HEIGHT_MIN",
     "PITCH_MAX",
     "PITCH_MIN",
+    "BEVPoints",
     "BEVTransform",
     "GroundCamera",
     "GroupBEVTransform",
+    "SDCAAccumulator",
     "bev_center",
     "bev_from_image",
     "bev_from_world",
+    "bev_points",
     "bev_roi_mask",
     "bev_scale",
     "bev_to_image",
     "bev_to_world",
     "bev_warp",
+    "chamfer_distance",
+    "evaluate_sdca",
     "focal_from_fov",
+    "global_risk",
+    "heatmap_peaks",
     "image_from_bev",
     "image_from_bev_jacobian",
     "image_from_world",
     "image_to_bev",
     "image_to_world",
     "image_warp",
+    "individual_risk",
+    "mask_iou",
+    "render_bev_map",
     "render_heatmap",
+    "risk_map",
+    "risk_mask",
+    "violating_pairs",
     "warp_homography",
     "world_from_bev",
     "world_from_image",
