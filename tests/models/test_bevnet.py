@@ -1,0 +1,453 @@
+"""BEV-Net: shapes through every branch, parameter counts of the paper configuration, the BEV-Transform
+calls into sdca_geom, ablations, teacher forcing, gradients, one optimisation step, errors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import sdca_geom
+from sdca_models.bevnet import (
+    BRANCHES,
+    DEFAULT_HEAD_PLANES,
+    PRESETS,
+    BEVNet,
+    BEVNetConfig,
+    ConvDecoder,
+    IVBranch,
+    PlaneAttention,
+    PoseBranch,
+    attention_fuse,
+    bevnet_config,
+    build_bevnet,
+    density,
+)
+from sdca_models.losses import bevnet_loss
+
+H, W = 64, 96  # image size of the fast tests; stride-8 features are 8 x 12
+
+
+def nparams(m) -> int:
+    return sum(p.numel() for p in m.parameters())
+
+
+def make_camera(B: int, size=(H, W), seed: int = 0) -> sdca_geom.GroundCamera:
+    g = torch.Generator().manual_seed(seed)
+    height = 5.0 + 5.0 * torch.rand(B, generator=g)
+    pitch = 0.3 + 0.6 * torch.rand(B, generator=g)
+    return sdca_geom.GroundCamera.from_fov(height, pitch, size)
+
+
+def make_batch(B: int = 2, size=(H, W), seed: int = 0) -> dict:
+    """A batch with the data layer's keys (see notes/batch-contract.md), random but fixed."""
+    g = torch.Generator().manual_seed(seed)
+    cam = make_camera(B, size, seed)
+
+    def blobs():
+        m = (torch.rand(B, 1, *size, generator=g) > 0.995).float()
+        m = torch.nn.functional.avg_pool2d(m, 5, stride=1, padding=2, count_include_pad=False)
+        return m / 25.0
+
+    return {
+        "image": torch.randn(B, 3, *size, generator=g),
+        "head_map": blobs(),
+        "feet_map": blobs(),
+        "bev_map": blobs(),
+        "camera_height": cam.height,
+        "camera_angle": cam.pitch,
+        "camera_fu": cam.fu,
+        "camera_fv": cam.fv,
+    }
+
+
+@pytest.fixture
+def tiny() -> BEVNet:
+    torch.manual_seed(0)
+    return build_bevnet("bevnet-tiny")
+
+
+@pytest.fixture
+def warp_spy(monkeypatch):
+    """Record every call of sdca_geom.bev_warp made by the model (and pass it through)."""
+    calls = []
+    real = sdca_geom.bev_warp
+
+    def spy(features, height, pitch, fu, fv, uc=None, vc=None, plane_heights=(0.0,), bev_size=None):
+        calls.append(
+            {
+                "shape": tuple(features.shape),
+                "height": height,
+                "pitch": pitch,
+                "fu": fu,
+                "fv": fv,
+                "uc": uc,
+                "vc": vc,
+                "planes": tuple(plane_heights),
+                "bev_size": bev_size,
+            }
+        )
+        return real(features, height, pitch, fu, fv, uc, vc, plane_heights=plane_heights, bev_size=bev_size)
+
+    monkeypatch.setattr(sdca_geom, "bev_warp", spy)
+    return calls
+
+
+# ------------------------------------------------------------------------------------------------
+# Parameter counts of the paper configuration (independent layer-shape formulas)
+# ------------------------------------------------------------------------------------------------
+
+
+def conv_bn(cin, cout, k=3):  # conv without bias + BN (gamma, beta)
+    return cin * cout * k * k + 2 * cout
+
+
+def decoder_count(cin, stem, up):
+    n = 0
+    for w in stem:
+        n, cin = n + conv_bn(cin, w), w
+    for w in up:
+        n += cin * w * 16 + 2 * w  # 4x4 deconv + BN
+        n += conv_bn(w, w)
+        cin = w
+    return n + cin * 16 + 1  # final 4x4 deconv to one map, with bias
+
+
+class TestPaperParameterCounts:
+    @pytest.mark.slow
+    def test_branches(self):
+        net = BEVNet(PRESETS["bevnet"])
+        vgg = 7_635_264 + 2 * 2688  # VGG-16 conv1_1..conv4_3 + BN
+        iv = vgg + decoder_count(512, (512, 256), (128, 64))
+        pose = 42_500_160 + (2048 * 512 + 512) + (512 * 2 + 2)  # ResNet-101 without fc + 2 FC layers
+        att = conv_bn(512, 128) + conv_bn(128, 64) + 64 * 9 + 1
+        bev = att + decoder_count(1024, (512, 256), (128, 64))
+        counts = {k: sum(p.numel() for p in ps) for k, ps in net.parameter_groups().items()}
+        assert nparams(net.head.encoder) == vgg
+        assert nparams(net.pose.backbone) == 42_500_160
+        assert counts == {"head": iv, "feet": iv, "pose": pose, "bev": bev}
+        assert nparams(net) == 2 * iv + pose + bev
+
+
+# ------------------------------------------------------------------------------------------------
+# Shapes through every branch
+# ------------------------------------------------------------------------------------------------
+
+
+class TestShapes:
+    def test_forward(self, tiny):
+        out = tiny(torch.randn(2, 3, H, W), make_camera(2), return_attention=True)
+        assert set(out) == {"head_map", "feet_map", "bev_map", "height", "pitch", "attention"}
+        assert out["head_map"].shape == out["feet_map"].shape == (2, 1, H, W)
+        assert out["bev_map"].shape == (2, 1, H, W)
+        assert out["height"].shape == out["pitch"].shape == (2,)
+        assert out["attention"].shape == (2, len(DEFAULT_HEAD_PLANES), H // 8, W // 8)
+        torch.testing.assert_close(out["attention"].sum(1), torch.ones(2, H // 8, W // 8))
+
+    def test_branch_modules(self, tiny):
+        x = torch.randn(2, 3, H, W)
+        feats, heat = tiny.head(x)
+        c = tiny.head.out_channels
+        assert feats.shape == (2, c, H // 8, W // 8) and heat.shape == (2, 1, H, W)
+        h, p = tiny.pose(x)
+        assert h.shape == p.shape == (2,)
+        planes = torch.randn(2, 8, c, 5, 7)
+        fused, w = tiny.attention(planes)
+        assert fused.shape == (2, c, 5, 7) and w.shape == (2, 8, 5, 7)
+        assert tiny.bev_decoder(torch.randn(2, 2 * c, 5, 7)).shape == (2, 1, 40, 56)
+
+    def test_bev_size(self, tiny, warp_spy):
+        out = tiny(torch.randn(1, 3, H, W), bev_size=(48, 80))
+        assert out["bev_map"].shape == (1, 1, 48, 80)
+        assert all(c["bev_size"] == (6, 10) for c in warp_spy)
+
+    def test_presets_build(self):
+        for name in ("bevnet-small", "bevnet-tiny"):
+            out = build_bevnet(name).eval()(torch.randn(1, 3, H, W))
+            assert out["bev_map"].shape == (1, 1, H, W)
+
+    def test_pose_range_and_init(self, tiny):
+        cfg = tiny.config
+        h, p = tiny.pose(torch.randn(3, 3, H, W) * 10)
+        assert torch.all(h > cfg.min_height)
+        assert torch.all((p >= sdca_geom.PITCH_MIN) & (p <= math.pi / 2))
+        # The untrained branch predicts the configured initial pose, whatever the image.
+        torch.testing.assert_close(h, torch.full((3,), cfg.init_height), atol=0.05, rtol=0)
+        torch.testing.assert_close(p, torch.full((3,), cfg.init_pitch), atol=0.05, rtol=0)
+        # Extreme logits stay inside the geometry's domain.
+        with torch.no_grad():
+            tiny.pose.head[-1].bias.copy_(torch.tensor([-200.0, 200.0]))
+        h, p = tiny.pose(torch.randn(2, 3, H, W))
+        assert torch.all(h >= cfg.min_height) and torch.all(p <= sdca_geom.PITCH_MAX + 1e-6)
+
+
+class TestAttention:
+    def test_fuse_against_loop(self):
+        g = torch.Generator().manual_seed(1)
+        planes = torch.randn(2, 3, 4, 2, 5, generator=g, dtype=torch.float64)
+        logits = torch.randn(2, 3, 2, 5, generator=g, dtype=torch.float64)
+        fused, w = attention_fuse(planes, logits)
+        ref = torch.zeros(2, 4, 2, 5, dtype=torch.float64)
+        for b in range(2):
+            for y in range(2):
+                for x in range(5):
+                    e = [math.exp(logits[b, i, y, x].item()) for i in range(3)]
+                    for i in range(3):
+                        ref[b, :, y, x] += planes[b, i, :, y, x] * e[i] / sum(e)
+                        assert abs(w[b, i, y, x].item() - e[i] / sum(e)) < 1e-12
+        torch.testing.assert_close(fused, ref)
+
+    def test_fuse_gradcheck(self):
+        planes = torch.randn(1, 3, 2, 2, 3, dtype=torch.float64, requires_grad=True)
+        logits = torch.randn(1, 3, 2, 3, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda a, b: attention_fuse(a, b)[0], (planes, logits))
+
+    def test_shared_vs_per_plane(self):
+        shared = PlaneAttention(8, (4, 4), 5, shared=True)
+        per = PlaneAttention(8, (4, 4), 5, shared=False)
+        assert len(shared.nets) == 1 and len(per.nets) == 5
+        assert nparams(per) == 5 * nparams(shared)
+        planes = torch.randn(2, 5, 8, 3, 4)
+        assert per(planes)[0].shape == shared(planes)[0].shape == (2, 8, 3, 4)
+        # Shared scorer is plane-equivariant: permuting the planes permutes the weights.
+        shared.eval()
+        perm = torch.tensor([4, 2, 0, 1, 3])
+        _, w = shared(planes)
+        _, wp = shared(planes[:, perm])
+        torch.testing.assert_close(wp, w[:, perm])
+        with pytest.raises(ValueError, match="5 planes"):
+            shared(torch.randn(1, 4, 8, 3, 4))
+
+
+# ------------------------------------------------------------------------------------------------
+# The BEV-Transform calls into sdca_geom
+# ------------------------------------------------------------------------------------------------
+
+
+class TestBEVTransform:
+    def test_planes_intrinsics_pose(self, tiny, warp_spy):
+        cam = make_camera(2)
+        out = tiny(torch.randn(2, 3, H, W), cam)
+        head, feet = warp_spy
+        assert head["planes"] == DEFAULT_HEAD_PLANES and feet["planes"] == (0.0,)
+        for c in warp_spy:
+            assert c["shape"][-2:] == (H // 8, W // 8) and c["bev_size"] == (H // 8, W // 8)
+            for k in ("fu", "fv", "uc", "vc"):  # intrinsics of the stride-8 map (paper §4.2)
+                torch.testing.assert_close(c[k], getattr(cam, k) / 8)
+            assert c["height"] is out["height"] and c["pitch"] is out["pitch"]  # predicted pose
+
+    def test_teacher_forcing(self, tiny, warp_spy):
+        cam = make_camera(2)
+        out = tiny(torch.randn(2, 3, H, W), cam, teacher_forcing=True)
+        for c in warp_spy:
+            torch.testing.assert_close(c["height"], cam.height)
+            torch.testing.assert_close(c["pitch"], cam.pitch)
+        # The BEV map then carries no gradient to the pose branch.
+        out["bev_map"].square().mean().backward()
+        assert all(p.grad is None for p in tiny.pose.parameters())
+        cfg_tf = build_bevnet("bevnet-tiny", teacher_forcing=True)
+        warp_spy.clear()
+        cfg_tf(torch.randn(2, 3, H, W), cam)
+        torch.testing.assert_close(warp_spy[0]["height"], cam.height)
+
+    def test_default_intrinsics_from_fov(self, tiny, warp_spy):
+        tiny(torch.randn(1, 3, H, W))
+        c = warp_spy[0]
+        fu = W / (2 * math.tan(math.radians(57.7) / 2))
+        fv = H / (2 * math.tan(math.radians(44.6) / 2))
+        for k, v in {"fu": fu, "fv": fv, "uc": W / 2, "vc": H / 2}.items():
+            assert abs(c[k].item() - v / 8) < 1e-4, k
+
+    def test_feature_bev_is_stride_8_of_full_bev(self):
+        # A BEV feature pixel covers 8x8 pixels of the full-resolution BEV map: s_feat = 8 s_full.
+        cam = make_camera(3, size=(384, 512))
+        s_full = cam.bev_scale(384)
+        s_feat = cam.scaled(1 / 8).bev_scale(48)
+        torch.testing.assert_close(s_feat, 8 * s_full)
+
+    def test_bev_loss_reaches_pose(self, tiny):
+        out = tiny(torch.randn(2, 3, H, W), make_camera(2))
+        out["bev_map"].square().mean().backward()
+        last = tiny.pose.head[-1].weight.grad
+        assert last is not None and last.abs().sum() > 0
+
+
+# ------------------------------------------------------------------------------------------------
+# Ablations (Table 1) and parameter groups
+# ------------------------------------------------------------------------------------------------
+
+
+class TestAblations:
+    def test_feet_only(self, warp_spy):
+        net = build_bevnet("bevnet-tiny", use_head=False)
+        out = net(torch.randn(1, 3, H, W), return_attention=True)
+        assert "head_map" not in out and "attention" not in out and "feet_map" in out
+        assert net.head is None and net.attention is None
+        assert [c["planes"] for c in warp_spy] == [(0.0,)]
+        assert sorted(net.branches()) == ["bev", "feet", "pose"]
+        assert net.bev_decoder.body[0].in_channels == net.feet.out_channels
+
+    def test_head_only(self, warp_spy):
+        net = build_bevnet("bevnet-tiny", use_feet=False)
+        out = net(torch.randn(1, 3, H, W))
+        assert "feet_map" not in out and "head_map" in out
+        assert [c["planes"] for c in warp_spy] == [DEFAULT_HEAD_PLANES]
+        assert net.bev_decoder.body[0].in_channels == net.head.out_channels
+
+    def test_no_group_transform(self, warp_spy):
+        net = build_bevnet("bevnet-tiny", group_transform=False)
+        out = net(torch.randn(1, 3, H, W), return_attention=True)
+        assert net.attention is None and "attention" not in out
+        assert [c["planes"] for c in warp_spy] == [(1.75,), (0.0,)]
+
+    def test_config_errors(self):
+        with pytest.raises(ValueError, match="both be False"):
+            bevnet_config("bevnet", use_head=False, use_feet=False)
+        with pytest.raises(ValueError, match="unknown BEV-Net preset"):
+            bevnet_config("bevnet-huge")
+        with pytest.raises(ValueError, match="unknown BEVNetConfig fields"):
+            bevnet_config("bevnet", vgg_depth=3)
+        with pytest.raises(ValueError, match="two up widths"):
+            BEVNetConfig(iv_decoder=((8,), (8, 4, 4)))
+        with pytest.raises(ValueError, match="init_pitch"):
+            BEVNetConfig(init_pitch=2.0)
+
+    def test_config_roundtrip(self):
+        cfg = bevnet_config("bevnet-small", use_feet=False)
+        d = cfg.to_dict()
+        # JSON/YAML turn tuples into lists.
+        d_lists = {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+        assert BEVNetConfig.from_dict(d_lists) == cfg
+        with pytest.raises(ValueError, match="unknown"):
+            BEVNetConfig.from_dict({"nope": 1})
+
+
+class TestParameterGroups:
+    def test_partition(self, tiny):
+        groups = tiny.parameter_groups()
+        assert tuple(groups) == BRANCHES
+        ids = [id(p) for ps in groups.values() for p in ps]
+        assert len(ids) == len(set(ids)) == len(list(tiny.parameters()))
+
+    def test_set_trainable(self, tiny):
+        tiny.set_trainable(["head", "feet", "pose"], False)
+        groups = tiny.parameter_groups()
+        assert not any(p.requires_grad for k in ("head", "feet", "pose") for p in groups[k])
+        assert all(p.requires_grad for p in groups["bev"])
+        tiny.set_trainable("pose")
+        assert all(p.requires_grad for p in groups["pose"])
+        with pytest.raises(ValueError, match="unknown branch"):
+            tiny.set_trainable("decoder", False)
+        build_bevnet("bevnet-tiny", use_head=False).set_trainable("head", False)  # absent: ignored
+
+
+# ------------------------------------------------------------------------------------------------
+# Gradients and optimisation
+# ------------------------------------------------------------------------------------------------
+
+
+def _conv_biases_before_bn(net) -> set[int]:
+    """The VGG convs' biases, each followed by a BatchNorm: in training mode the batch mean removes
+    them exactly, so their gradient is zero up to rounding (true of torchvision's vgg16_bn as well)."""
+    ids = set()
+    for branch in (net.head, net.feet):
+        if branch is not None:
+            for m in branch.encoder.features:
+                if isinstance(m, torch.nn.Conv2d):
+                    ids.add(id(m.bias))
+    return ids
+
+
+class TestGradients:
+    @pytest.mark.parametrize("mode", ["train", "eval"])
+    def test_every_parameter(self, mode):
+        torch.manual_seed(0)
+        net = build_bevnet("bevnet-tiny", pose_dropout=0.0)
+        net.train(mode == "train")
+        batch = make_batch(2)
+        cam = make_camera(2)
+        out = net(batch["image"], cam)
+        bevnet_loss(out, batch)["loss"].backward()
+        exempt = _conv_biases_before_bn(net) if mode == "train" else set()
+        for name, p in net.named_parameters():
+            assert p.grad is not None, name
+            assert torch.isfinite(p.grad).all(), name
+            if id(p) not in exempt:
+                assert p.grad.abs().sum() > 0, name
+
+    def test_one_step_reduces_loss(self):
+        torch.manual_seed(0)
+        net = build_bevnet("bevnet-tiny", pose_dropout=0.0).train()
+        batch = make_batch(2, seed=3)
+        cam = make_camera(2, seed=3)
+        opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+
+        def loss():
+            return bevnet_loss(net(batch["image"], cam), batch)["loss"]
+
+        l0 = loss()
+        opt.zero_grad()
+        l0.backward()
+        opt.step()
+        with torch.no_grad():
+            l1 = loss()
+        assert l1.item() < l0.item()
+
+
+# ------------------------------------------------------------------------------------------------
+# Errors and helpers
+# ------------------------------------------------------------------------------------------------
+
+
+class TestErrors:
+    def test_image(self, tiny):
+        with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
+            tiny(torch.randn(3, H, W))
+        with pytest.raises(ValueError, match="multiples of 8"):
+            tiny(torch.randn(1, 3, H + 4, W))
+        with pytest.raises(TypeError, match="floating-point"):
+            tiny(torch.zeros(1, 3, H, W, dtype=torch.uint8))
+
+    def test_camera(self, tiny):
+        with pytest.raises(ValueError, match="batch size 3"):
+            tiny(torch.randn(2, 3, H, W), make_camera(3))
+        with pytest.raises(TypeError, match="GroundCamera"):
+            tiny(torch.randn(2, 3, H, W), {"height": 1})
+        with pytest.raises(ValueError, match="teacher forcing needs"):
+            tiny(torch.randn(2, 3, H, W), teacher_forcing=True)
+        with pytest.raises(ValueError, match="bev_size"):
+            tiny(torch.randn(1, 3, H, W), bev_size=(50, 64))
+
+
+def test_decoder_upscale_and_density():
+    d = ConvDecoder(6, (4,), (4, 2))
+    assert d.upscale == 8 and d(torch.randn(1, 6, 3, 5)).shape == (1, 1, 24, 40)
+    m = torch.tensor([[-50.0, 0.0, 250.0]])
+    torch.testing.assert_close(density(m), torch.tensor([[0.0, 0.0, 2.5]]))
+
+
+def test_standalone_branches():
+    cfg = bevnet_config("bevnet-tiny")
+    assert isinstance(IVBranch(cfg).encoder.features, torch.nn.Sequential)
+    assert PoseBranch(cfg).backbone.out_channels == 8 * cfg.pose_width
+
+
+def test_imagenet_weights_into_branches(tmp_path):
+    from .test_backbones import torchvision_resnet_state_dict, torchvision_vgg16_bn_state_dict
+
+    vgg, res = torchvision_vgg16_bn_state_dict(), torchvision_resnet_state_dict("resnet18")
+    torch.save(vgg, tmp_path / "vgg.pth")
+    torch.save(res, tmp_path / "res.pth")
+    net = build_bevnet(
+        "bevnet-tiny",
+        vgg_width=1.0,
+        pose_width=64,
+        vgg_weights=tmp_path / "vgg.pth",
+        resnet_weights=tmp_path / "res.pth",
+    )
+    for branch in (net.head, net.feet):
+        assert torch.equal(branch.encoder.features[0].weight, vgg["features.0.weight"])
+    assert torch.equal(net.pose.backbone.layer3[0].conv1.weight, res["layer3.0.conv1.weight"])
+    with pytest.raises(ValueError, match="shape mismatches"):  # the narrow tiny encoders do not fit
+        build_bevnet("bevnet-tiny", vgg_weights=tmp_path / "vgg.pth")
