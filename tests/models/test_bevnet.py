@@ -451,3 +451,20 @@ def test_imagenet_weights_into_branches(tmp_path):
     assert torch.equal(net.pose.backbone.layer3[0].conv1.weight, res["layer3.0.conv1.weight"])
     with pytest.raises(ValueError, match="shape mismatches"):  # the narrow tiny encoders do not fit
         build_bevnet("bevnet-tiny", vgg_weights=tmp_path / "vgg.pth")
+
+
+def test_model_info_command(capsys):
+    import json
+
+    from sdca_models.cli import main
+
+    assert main(["model-info", "--preset", "bevnet-tiny", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    net = build_bevnet("bevnet-tiny")
+    groups = {k: sum(p.numel() for p in ps) for k, ps in net.parameter_groups().items()}
+    assert {k: info["parameters"][k] for k in groups} == groups
+    assert info["parameters"]["total"] == nparams(net)
+    assert info["parameters"]["head.encoder"] + info["parameters"]["head.decoder"] == groups["head"]
+    assert main(["model-info", "--preset", "bevnet-tiny", "--no-group"]) == 0
+    assert "bev.attention" not in capsys.readouterr().out
+    assert main(["model-info", "--preset", "nope"]) == 2
