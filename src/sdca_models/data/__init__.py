@@ -1,0 +1,62 @@
+"""Data: the CityUHK-X-BEV format (real and synthetic), its Dataset, batches and the synthetic generator.
+
+The batch contract (keys, shapes, meanings) is in ``docs/data.md``; :func:`collate_sdca` builds batches
+and :func:`camera_from_batch` their :class:`sdca_geom.GroundCamera`.
+"""
+
+from .cityuhk import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    PERSON_KEYS,
+    AnnotatedImage,
+    CityUHKBEV,
+    OriginalKeys,
+    build_from_original,
+    camera_from_batch,
+    collate_sdca,
+    hflip_item,
+    make_splits,
+    parse_annotation_csv,
+    read_splits,
+    roi_mask,
+    write_splits,
+)
+from .h5io import (
+    EXTRA_KEYS,
+    REQUIRED_KEYS,
+    SceneFormatError,
+    SceneInfo,
+    open_scene,
+    validate_scene,
+    write_scene,
+)
+from .synthetic import PRESETS, SynthConfig, generate_dataset, generate_scene
+
+__all__ = [
+    "EXTRA_KEYS",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "PERSON_KEYS",
+    "PRESETS",
+    "REQUIRED_KEYS",
+    "AnnotatedImage",
+    "CityUHKBEV",
+    "OriginalKeys",
+    "SceneFormatError",
+    "SceneInfo",
+    "SynthConfig",
+    "build_from_original",
+    "camera_from_batch",
+    "collate_sdca",
+    "generate_dataset",
+    "generate_scene",
+    "hflip_item",
+    "make_splits",
+    "open_scene",
+    "parse_annotation_csv",
+    "read_splits",
+    "roi_mask",
+    "validate_scene",
+    "write_scene",
+    "write_splits",
+]
