@@ -89,7 +89,11 @@ def chamfer_distance(pred: Tensor, gt: Tensor, empty_distance: float = EMPTY_DIS
             f"pred and gt must share dtype and device, got {pred.dtype}/{pred.device} "
             f"and {gt.dtype}/{gt.device}"
         )
-    if isinstance(empty_distance, bool) or not isinstance(empty_distance, int | float) or empty_distance < 0:
+    if (
+        isinstance(empty_distance, bool)
+        or not isinstance(empty_distance, int | float)
+        or not empty_distance >= 0
+    ):
         raise ValueError(f"empty_distance must be a non-negative number of metres, got {empty_distance!r}")
     M, N = pred.shape[0], gt.shape[0]
     if M == 0 and N == 0:

@@ -86,6 +86,8 @@ class TestChamferDistance:
             chamfer_distance(p, torch.tensor([[float("nan"), 0.0]]))
         with pytest.raises(ValueError, match="empty_distance"):
             chamfer_distance(p, p, empty_distance=-1.0)
+        with pytest.raises(ValueError, match="empty_distance"):
+            chamfer_distance(p, p, empty_distance=float("nan"))
 
 
 class TestMaskIoU:
