@@ -179,12 +179,17 @@ class TestScenes:
             assert np.ptp(np.degrees(a["camera_angle"])) <= 2 * SMALL.pose_jitter_deg + 1e-4
 
     def test_annotations_inside_image(self, scene_arrays):
+        """Heads inside the image; feet inside or (rarely, flagged occluded) below its bottom edge."""
         H, W = SMALL.image_size
         for a in scene_arrays:
             for i, k in enumerate(a["num_annotations"]):
-                for key in ("head_annotation", "feet_annotation"):
-                    u, v = a[key][i, 0, :k], a[key][i, 1, :k]
-                    assert ((u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)).all(), key
+                u, v = a["head_annotation"][i, 0, :k], a["head_annotation"][i, 1, :k]
+                assert ((u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)).all()
+                u, v = a["feet_annotation"][i, 0, :k], a["feet_annotation"][i, 1, :k]
+                assert ((u >= 0) & (u <= W - 1) & (v >= 0)).all()
+                below = v >= H - 0.5
+                assert not a["feet_visible"][i, :k][below].any()
+                assert below.mean() < 0.5
 
     def test_feet_backproject_to_world_and_heads_to_head_height(self, scene_arrays):
         """Independent pinhole back-projection of the annotations lands on the people's world positions."""

@@ -175,6 +175,7 @@ def write_scene(
     arrays: Mapping[str, np.ndarray],
     attrs: Mapping[str, object] | None = None,
     compression: str | None = "gzip",
+    compress_image: bool = False,
 ) -> Path:
     """Validate ``arrays`` and write them to ``path`` atomically (temp file in the same folder, then rename).
 
@@ -184,7 +185,10 @@ def write_scene(
         path: destination ``scene_NNN.h5``.
         arrays: the required keys (and optionally :data:`EXTRA_KEYS`) as numpy arrays.
         attrs: file attributes (strings, numbers).
-        compression: ``"gzip"`` (level 1, portable), ``"lzf"`` or None.
+        compression: filter of the maps, masks and annotations: ``"gzip"`` (level 1 with shuffle: the
+            standard HDF5 filter, readable everywhere), ``"lzf"`` (faster, h5py only) or None.
+        compress_image: also compress ``image``. Off by default: a noisy uint8 image shrinks by only ~25 %
+            with gzip at ~15x the write time of the raw bytes.
 
     Raises:
         SceneFormatError: on a missing key or a shape mismatch (nothing is written).
@@ -212,7 +216,7 @@ def write_scene(
         with h5py.File(tmp, "w") as f:
             for key, value in arrays.items():
                 arr = np.ascontiguousarray(value, dtype=schema[key][1])
-                kw = dict(opts)
+                kw = dict(opts) if (key != "image" or compress_image) else {}
                 if arr.ndim >= 1 and arr.size > 0:
                     kw["chunks"] = (1, *arr.shape[1:]) if arr.ndim > 1 else (arr.shape[0],)
                 else:

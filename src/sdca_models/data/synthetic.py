@@ -102,7 +102,7 @@ class SynthConfig:
     group_size_probs: tuple[float, ...] = (0.6, 0.2, 0.1, 0.05, 0.03, 0.02)
     close_share: float = 0.5
     min_spacing: float = 0.5
-    visible_threshold: float = 0.5
+    visible_threshold: float = 0.75
     seed: int = 0
     compression: str | None = "gzip"
     extra: dict = field(default_factory=dict, compare=False, repr=False)
@@ -204,7 +204,7 @@ def sample_scene(cfg: SynthConfig, index: int) -> dict:
         "height": h,
         "pitch": th,
         # Mean crowd size of the scene (log-uniform), per image around it.
-        "crowd": float(math.exp(rng.uniform(math.log(max(lo, 5)), math.log(max(hi * 0.75, max(lo, 5) + 1))))),
+        "crowd": float(math.exp(rng.uniform(math.log(max(lo, 8)), math.log(max(hi * 0.85, max(lo, 8) + 1))))),
         "ground": {
             "base": np.clip(base, 0.05, 0.95),
             "alt": np.clip(base * rng.uniform(0.75, 1.2, 3), 0.05, 0.95),
@@ -356,11 +356,14 @@ def _region(cam: g.GroundCamera, P: np.ndarray, cfg: SynthConfig, scene: dict) -
     x_far = max(x_far, x_near + 1.0)
     depth_far = x_far * math.cos(float(cam.pitch[0])) + float(cam.height[0]) * math.sin(float(cam.pitch[0]))
     y_max = depth_far * (W / 2) / float(cam.fu[0]) * 1.05 + 1.0
-    return {"x": (x_near, x_far), "y": y_max, "s": s, "xc": xc}
+    # Slightly nearer than the image bottom too: people whose feet are cut off by the image border, head
+    # inside (the real CSVs have such "Estimation" feet below the image).
+    return {"x": (max(0.3, x_near - 0.8), x_far), "y": y_max, "s": s, "xc": xc}
 
 
 def _visible(P: np.ndarray, xy: np.ndarray, top: float, cfg: SynthConfig) -> np.ndarray:
-    """Feet inside the image (1 px margin) and the head's top inside too."""
+    """Head top inside the image; feet inside it (1 px margin) or below its bottom edge by at most a fifth of
+    the person's image height (cut off by the border)."""
     H, W = cfg.image_size
     n = xy.shape[0]
     feet, df = _project(P, np.column_stack([xy, np.zeros(n)]))
@@ -371,7 +374,7 @@ def _visible(P: np.ndarray, xy: np.ndarray, top: float, cfg: SynthConfig) -> np.
         & (feet[:, 0] >= 1)
         & (feet[:, 0] <= W - 2)
         & (feet[:, 1] >= 1)
-        & (feet[:, 1] <= H - 2)
+        & (feet[:, 1] <= H - 2 + 0.2 * (feet[:, 1] - head[:, 1]))
         & (head[:, 0] >= 0)
         & (head[:, 0] <= W - 1)
         & (head[:, 1] >= 0.5)
@@ -903,6 +906,7 @@ def render_image(
             break
         people = people.subset(keep)
     feet_frac = _visible_fraction(owner, tracked, people.n, 0, feet_uv, W, H)
+    feet_frac[feet_uv[:, 1] >= H - 0.5] = 0.0  # feet outside the image cannot be seen
     bev = cam.world_to_bev(torch.from_numpy(people.xy[None]), cfg.bev)[0].numpy()
     img = np.clip(img + noise, 0.0, 1.0)
     image = (img * 255.0 + 0.5).astype(np.uint8).transpose(2, 0, 1)
