@@ -288,11 +288,12 @@ def evaluate_sdca(
     s, T = _geometry(camera, scale, world_from_bev, B, (H, W), dev)
 
     with torch.no_grad():
-        p64, t64 = pred.detach().to(torch.float64), target.detach().to(torch.float64)
+        both = torch.cat([pred.detach(), target.detach()], dim=1).to(torch.float64)
+        p64, t64 = both[:, 0:1], both[:, 1:2]
         mse = (p64 - t64).pow(2).mean(dim=(1, 2, 3))
 
         # Both maps share each image's disc: one kernel FFT for the pair.
-        risk = _disc_sum(torch.cat([p64, t64], dim=1), (d0 / s) ** 2).clamp_min(0.0)
+        risk = _disc_sum(both, (d0 / s) ** 2).clamp_min(0.0)
         masks = risk >= risk_threshold
         pm, gm = masks[:, 0:1], masks[:, 1:2]
         iou = mask_iou(pm, gm)
