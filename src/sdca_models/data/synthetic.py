@@ -227,7 +227,7 @@ def sample_scene(cfg: SynthConfig, index: int) -> dict:
         "sun": (float(rng.uniform(0, 2 * math.pi)), math.radians(float(rng.uniform(35.0, 70.0)))),
         "shadow": float(rng.uniform(0.35, 0.6)),
         "light": float(rng.uniform(0.8, 1.15)),
-        "sensor": rng.standard_normal((cfg.image_size[0] + 16, cfg.image_size[1] + 16, 3), dtype=np.float32),
+        "sensor": rng.standard_normal((3, cfg.image_size[0] + 16, cfg.image_size[1] + 16), dtype=np.float32),
     }
     # A row of buildings across the far end of the place (when it would be in view).
     cam = make_camera(h, th, cfg.image_size, cfg.fov_deg)
@@ -656,7 +656,7 @@ def _line_coverage(coord: np.ndarray, period: float, width: float, fp: np.ndarra
 
 
 def render_background(cam: g.GroundCamera, P: np.ndarray, scene: dict, cfg: SynthConfig) -> dict:
-    """Ground, buildings and sky for one camera: ``image (H, W, 3)`` float32 in [0, 1] and the ground mask.
+    """Ground, buildings and sky for one camera: ``image (3, H, W)`` float32 in [0, 1] and the ground rows.
 
     A zero-roll camera sees the lines ``x = const`` of the ground as image rows, and along a row ``y`` is
     affine in ``u``; so :func:`sdca_geom.image_to_world` of the two ends of every row gives the exact world
@@ -686,7 +686,9 @@ def render_background(cam: g.GroundCamera, P: np.ndarray, scene: dict, cfg: Synt
     u_col = np.arange(W, dtype=np.float64)
     h = float(cam.height[0])
     fv = float(cam.fv[0])
-    img = np.empty((H, W, 3), dtype=f32)
+    # Planar (3, H, W): every colour operation is a contiguous 2-D one (an (H, W, 3) layout with
+    # broadcast colours is ~4x slower).
+    img = np.empty((3, H, W), dtype=f32)
     sky_top, sky_bot = (c.astype(f32) for c in scene["sky"])
     haze = scene["haze"]
 
@@ -719,17 +721,19 @@ def render_background(cam: g.GroundCamera, P: np.ndarray, scene: dict, cfg: Synt
         noise = f32(gp["noise_amp"][1]) * np.repeat(np.repeat(coarse, 2, 0), 2, 1)[: rows.size, :W]
         shade = (1.0 + tile_shade + noise) * (1.0 - f32(1.0 - gp["grout_dark"]) * grout)
         base, alt = gp["base"].astype(f32), gp["band_color"].astype(f32)
-        col = base + band[..., None] * (alt - base)
-        fog = (1.0 - np.exp(-depth / haze)).astype(f32)[:, None, None]
-        img[rows] = col * shade[..., None] * (1 - fog) + sky_bot * fog
+        fog = (1.0 - np.exp(-depth / haze)).astype(f32)[:, None]
+        shade *= 1 - fog
+        band_shade = band * shade
+        for c in range(3):
+            img[c, rows] = base[c] * shade + (alt[c] - base[c]) * band_shade + sky_bot[c] * fog
 
     rows = np.flatnonzero(~g_row)
     if rows.size:
         vv = rows.astype(np.float64)[:, None]
         d = [Minv[k, 0] * u_col[None, :] + Minv[k, 1] * vv + Minv[k, 2] for k in range(3)]
         dn = np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
-        tsky = np.clip(d[2] / dn * 3.0, 0.0, 1.0).astype(f32)[..., None]
-        out = sky_bot + tsky * (sky_top - sky_bot)
+        tsky = np.clip(d[2] / dn * 3.0, 0.0, 1.0).astype(f32)
+        out = np.stack([sky_bot[c] + tsky * (sky_top[c] - sky_bot[c]) for c in range(3)])
         if wall is not None:
             dx = d[0]
             t_w = np.where(dx > 1e-9, wall["x"] / np.maximum(dx, 1e-9), np.inf)
@@ -745,15 +749,14 @@ def render_background(cam: g.GroundCamera, P: np.ndarray, scene: dict, cfg: Synt
             win_z = _line_coverage(
                 (zw - wall["floor"] / 2).astype(f32), wall["floor"], 0.45 * wall["floor"], fpw
             )
-            windows = (win_y * win_z * (zw > 3.5))[..., None].astype(f32)
-            shop = ((zw < 3.2) * 0.25)[..., None].astype(f32)
-            wall_col = (
-                wall["colors"][blk].astype(f32) * (1 - 0.55 * windows) * (1 - shop) + f32(0.15) * windows
-            )
-            fog = (1.0 - np.exp(-np.where(on_wall, t_w, 0.0) / haze)).astype(f32)[..., None]
-            wall_col = wall_col * (1 - fog) + sky_bot * fog
-            out = np.where(on_wall[..., None], wall_col, out)
-        img[rows] = out
+            windows = (win_y * win_z * (zw > 3.5)).astype(f32)
+            fog = (1.0 - np.exp(-np.where(on_wall, t_w, 0.0) / haze)).astype(f32)
+            gain = (1 - 0.55 * windows) * (1 - 0.25 * (zw < 3.2)).astype(f32) * (1 - fog)
+            wc = wall["colors"].astype(f32)
+            for c in range(3):
+                wall_c = wc[blk, c] * gain + f32(0.15) * windows * (1 - fog) + sky_bot[c] * fog
+                out[c] = np.where(on_wall, wall_c, out[c])
+        img[:, rows] = out
     img *= f32(scene["light"])
     return {"image": img, "ground_rows": g_row}
 
@@ -813,7 +816,7 @@ def _draw_people(img, P, people: People, scene: dict, cfg: SynthConfig):
         sl = shadow[v0 : v0 + mask.shape[0], u0 : u0 + mask.shape[1]]
         f = np.where(mask, dark + (1 - dark) * np.clip(r2, 0, 1) ** 2, 1.0).astype(np.float32)
         np.minimum(sl, f, out=sl)
-    img *= shadow[..., None]
+    img *= shadow[None]
 
     centre = np.concatenate([parts["centre"], occ["centre"]])
     axes = np.concatenate([parts["axes"], occ["axes"]])
@@ -837,7 +840,7 @@ def _draw_people(img, P, people: People, scene: dict, cfg: SynthConfig):
         shade = np.sqrt(np.clip(1.0 - r2[mask], 0.0, 1.0)).astype(np.float32) * np.float32(0.5) + np.float32(
             0.5
         )
-        img[v0 : v0 + hh, u0 : u0 + ww][mask] = colors[k] * shade[:, None]
+        img[:, v0 : v0 + hh, u0 : u0 + ww][:, mask] = colors[k][:, None] * shade[None, :]
         i = owners[k]
         owner[v0 : v0 + hh, u0 : u0 + ww][mask] = i
         kind = kinds[k]
@@ -889,7 +892,7 @@ def render_image(
     bg = render_background(cam, P, scene, cfg)
     # Sensor noise: a window of the scene's noise buffer at a random offset (cheaper than fresh draws).
     oy, ox = rng.integers(0, 17, 2)
-    noise = scene["sensor"][oy : oy + H, ox : ox + W] * np.float32(rng.uniform(0.006, 0.016))
+    noise = scene["sensor"][:, oy : oy + H, ox : ox + W] * np.float32(rng.uniform(0.006, 0.016))
 
     for _attempt in range(2):
         img = bg["image"].copy()
@@ -909,7 +912,7 @@ def render_image(
     feet_frac[feet_uv[:, 1] >= H - 0.5] = 0.0  # feet outside the image cannot be seen
     bev = cam.world_to_bev(torch.from_numpy(people.xy[None]), cfg.bev)[0].numpy()
     img = np.clip(img + noise, 0.0, 1.0)
-    image = (img * 255.0 + 0.5).astype(np.uint8).transpose(2, 0, 1)
+    image = (img * 255.0 + 0.5).astype(np.uint8)
     return SynthImage(
         image=np.ascontiguousarray(image),
         height=h,
