@@ -55,6 +55,8 @@ def end_to_end(images: int, workers: int, preset: str, compression: str | None) 
         "projected_1000_images_s": 1000 * wall / n,
         "in_worker_generate_ms_per_image": 1e3 * summary["generate_s_per_image_in_worker"],
         "in_worker_write_ms_per_image": 1e3 * summary["write_s_per_image_in_worker"],
+        "in_worker_cpu_ms_per_image": 1e3 * summary["cpu_s_per_image_in_worker"],
+        "idle_machine_projection_1000_images_s": 1000 * summary["cpu_s_per_image_in_worker"] / workers,
         "mb_per_image": size / n / 1e6,
         "people_per_image": summary["people_per_image"],
         "feet_visible_share": summary["feet_visible_share"],

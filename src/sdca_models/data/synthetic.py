@@ -1029,7 +1029,7 @@ def scene_stats(arrays: dict[str, np.ndarray], d0: float = 1.5) -> dict[str, flo
 def _write_one(args) -> dict:
     cfg, index, out_dir = args
     torch.set_num_threads(1)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     arrays = generate_scene(cfg, index)
     t1 = time.perf_counter()
     path = Path(out_dir) / f"scene_{index:03d}.h5"
@@ -1046,7 +1046,9 @@ def _write_one(args) -> dict:
         compression=cfg.compression,
     )
     stats = scene_stats(arrays)
-    stats.update(scene=index, generate_s=t1 - t0, write_s=time.perf_counter() - t1)
+    stats.update(
+        scene=index, generate_s=t1 - t0, write_s=time.perf_counter() - t1, cpu_s=time.process_time() - c0
+    )
     return stats
 
 
@@ -1104,6 +1106,9 @@ def generate_dataset(
         "wall_s": wall,
         "generate_s_per_image_in_worker": sum(r["generate_s"] for r in results) / max(images, 1),
         "write_s_per_image_in_worker": sum(r["write_s"] for r in results) / max(images, 1),
+        # CPU time is insensitive to other processes on the machine: images x this / cores is the wall
+        # time on an otherwise idle machine (plus process start-up).
+        "cpu_s_per_image_in_worker": sum(r["cpu_s"] for r in results) / max(images, 1),
     }
     tmp = out / ".synth_summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2))
