@@ -15,6 +15,8 @@ from . import __version__
 COMMANDS = [
     "demo",
     "synth",
+    "train",
+    "evaluate",
     "model_info",
 ]
 

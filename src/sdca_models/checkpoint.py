@@ -1,0 +1,186 @@
+r"""Checkpoints that survive crashes, and the random-number-generator states for bit-for-bit resume.
+
+* :func:`atomic_save` writes ``torch.save`` output to a temporary file in the destination folder,
+  flushes and ``fsync``\ s it, ``os.replace``\ s it over the destination and ``fsync``\ s the folder: a
+  crash at any moment leaves either the previous file or the new one, never a torn file.
+* :func:`load_checkpoint` reads with ``torch.load(weights_only=True)`` (no arbitrary pickles) and turns
+  every failure — a missing file, a truncated or foreign file, a missing key — into a
+  :class:`CheckpointError` naming the file and what is wrong.
+* :func:`rng_state` / :func:`set_rng_state` capture the torch (CPU and CUDA), numpy and Python
+  ``random`` generators as tensors and primitive containers only, as ``weights_only`` loading requires.
+
+A checkpoint is a dict with ``format`` = :data:`FORMAT`, ``kind`` (``"full"``: everything to resume;
+``"weights"``: a snapshot for evaluation), ``config`` (the run's config as a dict), ``model_config``
+(the :class:`sdca_models.bevnet.BEVNetConfig` as a dict), ``model`` (the state dict) and ``progress``;
+full checkpoints add ``optimizer``, ``scheduler``, ``scaler`` and ``rng``.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import random
+import tempfile
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "FORMAT",
+    "CheckpointError",
+    "atomic_save",
+    "load_checkpoint",
+    "rng_state",
+    "set_rng_state",
+]
+
+#: The ``format`` tag of every checkpoint this module writes.
+FORMAT = "sdca-checkpoint-1"
+_REQUIRED = {
+    "full": ("config", "model_config", "model", "optimizer", "progress", "rng"),
+    "weights": ("config", "model_config", "model", "progress"),
+}
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be read or is not an sdca checkpoint; the message names the file."""
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # e.g. platforms without directory file descriptors
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save(obj)`` to ``path`` atomically: temp file + flush + fsync + ``os.replace``.
+
+    The temporary file lives in the destination folder (``os.replace`` is atomic only within one file
+    system) and is removed when writing fails, so an interrupted save leaves the previous ``path``
+    untouched and no stray file behind (except after a hard kill, which leaves a ``.*.tmp`` file that
+    the next save of the same name ignores).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read and check a checkpoint written by :func:`atomic_save` with the sdca layout.
+
+    Raises:
+        CheckpointError: no such file; not a torch file (truncated, empty, foreign bytes); a file that
+            needs pickled objects ``weights_only`` refuses; not an sdca checkpoint (``format``); a
+            missing key for its ``kind``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: empty file (an interrupted copy?), not a checkpoint")
+    if not zipfile.is_zipfile(path):
+        # torch.save writes a zip archive whose directory sits at the end: a truncated file has none.
+        raise CheckpointError(
+            f"{path}: not a readable torch checkpoint (truncated or corrupt?): no zip archive directory"
+        )
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if "Unsupported global" in ln] or [str(exc)[:200]]
+        raise CheckpointError(
+            f"{path}: refused by torch.load(weights_only=True) — it holds objects other than tensors and "
+            f"primitive containers, so it was not written by sdca: {lines[0]}"
+        ) from None
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError) as exc:
+        raise CheckpointError(
+            f"{path}: not a readable torch checkpoint (truncated or corrupt?): {type(exc).__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''}"
+        ) from None
+    if not isinstance(data, Mapping) or data.get("format") != FORMAT:
+        got = data.get("format") if isinstance(data, Mapping) else type(data).__name__
+        raise CheckpointError(f"{path}: not an sdca checkpoint (expected format {FORMAT!r}, got {got!r})")
+    kind = data.get("kind")
+    if kind not in _REQUIRED:
+        raise CheckpointError(
+            f"{path}: unknown checkpoint kind {kind!r}; expected one of {sorted(_REQUIRED)}"
+        )
+    missing = [k for k in _REQUIRED[kind] if k not in data]
+    if missing:
+        raise CheckpointError(f"{path}: {kind} checkpoint lacks key(s) {missing}")
+    return dict(data)
+
+
+# --------------------------------------------------------------------------------------------------
+# Random number generators as tensors and primitives.
+# --------------------------------------------------------------------------------------------------
+
+
+def rng_state() -> dict[str, Any]:
+    """The states of torch's CPU (and every CUDA device's), numpy's global and Python's ``random``
+    generators, as tensors and primitive containers (``weights_only``-loadable)."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002 (capture the global one)
+    version, internal, gauss_next = random.getstate()
+    out = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "kind": str(kind),
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": {
+            "version": int(version),
+            "internal": torch.tensor(internal, dtype=torch.int64),
+            "gauss_next": gauss_next,
+        },
+        "cuda": [],
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        out["cuda"] = [s.clone() for s in torch.cuda.get_rng_state_all()]
+    return out
+
+
+def set_rng_state(state: Mapping[str, Any]) -> None:
+    """Restore the generators captured by :func:`rng_state`."""
+    torch.set_rng_state(state["torch"].to(torch.uint8).cpu())
+    n = state["numpy"]
+    np.random.set_state(  # noqa: NPY002 (restore the global one)
+        (
+            n["kind"],
+            n["keys"].numpy().astype(np.uint32),
+            int(n["pos"]),
+            int(n["has_gauss"]),
+            float(n["cached_gaussian"]),
+        )
+    )
+    p = state["python"]
+    random.setstate((int(p["version"]), tuple(int(v) for v in p["internal"].tolist()), p["gauss_next"]))
+    cuda = state.get("cuda") or []
+    if cuda and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([s.to(torch.uint8).cpu() for s in cuda])

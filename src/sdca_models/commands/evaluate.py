@@ -1,0 +1,143 @@
+"""``sdca evaluate [CHECKPOINT] --data DIR --split test [--baseline NAME]``: the Table 1 columns."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sdca_models.baselines import BASELINES, MODEL_BASELINES
+    from sdca_models.checkpoint import CheckpointError
+    from sdca_models.config import ConfigError, EvalConfig
+    from sdca_models.data import CityUHKBEV
+    from sdca_models.evaluate import (
+        baseline_predictor,
+        evaluate,
+        markdown_table,
+        model_predictor,
+        write_report,
+    )
+
+    needs_model = args.baseline is None or args.baseline in MODEL_BASELINES
+    if needs_model and args.checkpoint is None:
+        what = f"baseline {args.baseline!r}" if args.baseline else "evaluating a model"
+        print(f"sdca evaluate: {what} needs a CHECKPOINT", file=sys.stderr)
+        return 2
+    model, ckpt, magnification = None, None, 100.0
+    if needs_model:
+        from sdca_models.train import load_model
+
+        try:
+            model, ckpt = load_model(args.checkpoint, device=args.device)
+        except CheckpointError as exc:
+            print(f"sdca evaluate: {exc}", file=sys.stderr)
+            return 2
+        magnification = float(ckpt["config"].get("loss", {}).get("magnification", 100.0))
+    try:
+        cfg = EvalConfig(teacher_forcing=args.teacher_forcing, gt_from=args.gt_from)
+        ds = CityUHKBEV(args.data, split=args.split, protocol=args.protocol, split_file=args.split_file)
+    except (ConfigError, OSError, ValueError) as exc:
+        print(f"sdca evaluate: {exc}", file=sys.stderr)
+        return 2
+    if args.baseline is None:
+        name = args.name or f"BEV-Net ({Path(args.checkpoint).name})"
+        predictor = model_predictor(model, teacher_forcing=args.teacher_forcing, magnification=magnification)
+    else:
+        name = args.name or args.baseline
+        opts = {"plane_height": args.plane_height, "sigma": args.sigma}
+        if args.baseline in MODEL_BASELINES:
+            opts["magnification"] = magnification
+        predictor = baseline_predictor(args.baseline, model, **opts)
+    if args.out is not None:
+        out = Path(args.out)
+    elif args.checkpoint is not None:
+        out = (
+            Path(args.checkpoint).parent
+            / f"eval-{args.split}"
+            / (args.baseline or Path(args.checkpoint).stem)
+        )
+    else:
+        out = Path("eval") / f"{args.baseline}-{args.split}"
+    result = evaluate(
+        predictor,
+        ds,
+        name=name,
+        cfg=cfg,
+        batch_size=args.batch_size,
+        max_images=args.max_images,
+        pictures=args.pictures,
+        picture_dir=out / "pictures",
+        progress=not args.quiet,
+    )
+    info = {
+        "checkpoint": str(args.checkpoint) if args.checkpoint else None,
+        "baseline": args.baseline,
+        "baseline_description": BASELINES.get(args.baseline) if args.baseline else None,
+        "data": str(args.data),
+        "split": args.split,
+        "protocol": args.protocol,
+        "eval": {"teacher_forcing": cfg.teacher_forcing, "gt_from": cfg.gt_from},
+    }
+    if ckpt is not None:
+        info["checkpoint_progress"] = {
+            k: ckpt["progress"].get(k) for k in ("epoch", "step", "wall_time_s", "train_time_s", "finished")
+        }
+    write_report(result, out, info)
+    if args.json:
+        print(json.dumps({**result.to_json(), **info}, indent=2))
+    else:
+        print(markdown_table([result]), end="")
+        extra = {k: v for k, v in result.extra.items() if k != "num_images"}
+        if extra:
+            print(" ".join(f"{k}={v:.4g}" for k, v in extra.items()))
+        print(
+            f"reports in {out}/ (metrics.json, table.md, per_image.csv"
+            + (", pictures/)" if args.pictures else ")")
+        )
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from sdca_models.baselines import BASELINES
+
+    p = sub.add_parser(
+        "evaluate",
+        help="score a checkpoint or a baseline on a split: Table 1 columns (markdown, JSON, per-image CSV)",
+        description="Run a BEV-Net checkpoint or a baseline over a split and report BEV MSE, Chamfer D, "
+        "local risk IoU and global risk MSE (sdca_geom.evaluate_sdca). Baselines: "
+        + "; ".join(f"{k}: {v}" for k, v in BASELINES.items()),
+    )
+    p.add_argument(
+        "checkpoint",
+        metavar="CHECKPOINT",
+        nargs="?",
+        default=None,
+        help="a checkpoint (last.pt, best.pt, epoch_NNNN.pt); optional for model-free baselines",
+    )
+    p.add_argument("--data", required=True, help="folder of scene_NNN.h5 files and splits.json")
+    p.add_argument("--split", default="test", help="part of the split file (default test)")
+    p.add_argument("--protocol", default="mixed", choices=["mixed", "scene"])
+    p.add_argument("--split-file", default=None)
+    p.add_argument("--baseline", default=None, choices=sorted(BASELINES))
+    p.add_argument("--plane-height", type=float, default=1.75, help="head plane of the CC baselines (m)")
+    p.add_argument("--sigma", type=float, default=5.0, help="BEV sigma (px) of cc-oracle-points")
+    p.add_argument("--teacher-forcing", action="store_true", help="warp with the GT pose (diagnostic)")
+    p.add_argument(
+        "--gt-from",
+        default="points",
+        choices=["points", "peaks"],
+        help="Chamfer ground truth: annotated feet points (default) or GT map peaks",
+    )
+    p.add_argument("--pictures", type=int, default=0, metavar="N", help="draw the first N images")
+    p.add_argument("--out", default=None, help="report folder")
+    p.add_argument("--name", default=None, help="method name in the table")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--max-images", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the markdown row")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_run)

@@ -1,0 +1,814 @@
+r"""Staged training of BEV-Net (paper §5.1): ``sdca train CONFIG``, single process or under torchrun.
+
+The recipe is a list of stages (:class:`sdca_models.config.StageConfig`) run one after another; the
+paper's is
+
+1. **pretrain** (50 epochs): the head, feet and pose branches with their own losses; the BEV loss is off
+   (weight 0), which also stops gradients through the untrained BEV branch into the encoders;
+2. **bev** (5 epochs): the BEV branch alone, the other branches frozen (``requires_grad=False``, their
+   BatchNorm in eval mode);
+3. **joint** (195 epochs): the branches are unfrozen step by step (one group per ``unfreeze_every``
+   epochs) and trained jointly with the full loss ``8 L_BEV + L_head + L_feet + L_pose``.
+
+Every stage uses AdamW (lr 8e-4) whose learning rate decays by 0.98 per epoch (one schedule over the whole
+run unless a stage sets ``restart_lr``), batches of 8 images and the train/val parts of the split file.
+
+Checkpoints (:mod:`sdca_models.checkpoint`): ``last.pt`` after every epoch (and every
+``checkpoint.every_steps`` steps, and when a time or step budget stops the run), ``best.pt`` when the
+validation score improves, weights-only ``epoch_NNNN.pt`` snapshots if asked. ``resume=True`` continues
+from ``last.pt`` bit for bit: the model, optimizer, gradient scaler, learning rate, stage, epoch, step,
+position in the epoch's data order (a pure function of seed and epoch, :class:`EpochSampler`), the
+running sums of the epoch's losses and the torch/numpy/python RNG states of every rank are restored, and
+the logs are cut back to the checkpoint.
+
+Logs in ``out_dir``: ``log.jsonl`` (one record per step and per epoch: every loss term, learning rate,
+times, validation losses and SDCA metrics), ``steps.csv``, ``epochs.csv``, ``loss_curves.png`` and
+``summary.json``. Design decisions are in ``docs/training.md``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, Dataset
+
+from . import distributed as D
+from .bevnet import BEVNet, BEVNetConfig, build_bevnet
+from .checkpoint import FORMAT, CheckpointError, atomic_save, load_checkpoint, rng_state, set_rng_state
+from .config import (
+    ConfigError,
+    StageConfig,
+    TrainConfig,
+    _arch_overrides,
+    config_diff,
+    config_from_dict,
+    config_to_dict,
+)
+from .losses import LossWeights, bevnet_loss
+
+__all__ = [
+    "EpochPlan",
+    "FlipDataset",
+    "InMemoryDataset",
+    "Trainer",
+    "build_datasets",
+    "build_model",
+    "config_of_checkpoint",
+    "ensure_data",
+    "load_model",
+    "plan_epoch",
+    "seed_everything",
+    "train",
+]
+
+
+#: Settings a resumed run may change without changing what it computes (budgets, display).
+_RESUME_NEUTRAL = {"runtime.max_steps", "runtime.max_minutes", "log.progress", "log.plot", "data.num_workers"}
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch (CPU and CUDA), numpy's global generator and Python's ``random``."""
+    random.seed(seed)
+    np.random.seed(seed % (2**32))  # noqa: NPY002 (third-party code may use it)
+    torch.manual_seed(seed)
+
+
+def build_model(cfg: TrainConfig) -> BEVNet:
+    """The BEV-Net of ``cfg.model`` (preset + ``arch`` overrides, optional local ImageNet weights)."""
+    m = cfg.model
+    return build_bevnet(
+        m.preset,
+        vgg_weights=m.vgg_weights or None,
+        resnet_weights=m.resnet_weights or None,
+        **_arch_overrides(m.arch),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------------
+
+
+class FlipDataset(Dataset):
+    """Wraps a dataset of batch-contract items; an index ``(i, flip)`` mirrors item ``i`` when ``flip``.
+
+    The flip is :func:`sdca_models.data.hflip_item` (exact, about ``u = W/2``). Deciding it in the sampler
+    (:class:`sdca_models.distributed.EpochSampler`) instead of with a global RNG inside the dataset
+    makes the augmentation a function of (seed, epoch, index) only: the same in every worker process,
+    under DDP, and after a resume.
+    """
+
+    def __init__(self, base: Dataset) -> None:
+        self.base = base
+
+    def __len__(self) -> int:
+        return len(self.base)  # type: ignore[arg-type]
+
+    def __getitem__(self, key: int | tuple[int, bool]) -> dict[str, Tensor]:
+        from .data import hflip_item
+
+        i, flip = key if isinstance(key, tuple) else (key, False)
+        item = self.base[i]
+        return hflip_item(item) if flip else item
+
+
+class InMemoryDataset(Dataset):
+    """Keeps every item of ``base`` after its first read (small data sets; ``data.cache_in_memory``)."""
+
+    def __init__(self, base: Dataset) -> None:
+        self.base = base
+        self._items: dict[int, dict[str, Tensor]] = {}
+
+    def __len__(self) -> int:
+        return len(self.base)  # type: ignore[arg-type]
+
+    def __getitem__(self, i: int) -> dict[str, Tensor]:
+        item = self._items.get(i)
+        if item is None:
+            item = self._items[i] = self.base[i]
+        return {k: v.clone() for k, v in item.items()}
+
+
+def build_datasets(cfg: TrainConfig) -> tuple[FlipDataset, Dataset]:
+    """``(train, val)`` datasets of ``cfg.data`` (un-flipped CityUHK-X-BEV items; the sampler flips)."""
+    from .data import CityUHKBEV
+
+    d = cfg.data
+    split_file = d.split_file or None
+    train = CityUHKBEV(d.root, split=d.train_split, protocol=d.protocol, split_file=split_file, hflip=0.0)
+    val: Dataset = CityUHKBEV(
+        d.root, split=d.val_split, protocol=d.protocol, split_file=split_file, hflip=0.0
+    )
+    if d.val_max_images and d.val_max_images < len(val):
+        val = torch.utils.data.Subset(val, range(d.val_max_images))
+    if cfg.data.cache_in_memory:
+        train, val = InMemoryDataset(train), InMemoryDataset(val)
+    return FlipDataset(train), val
+
+
+def ensure_data(cfg: TrainConfig, env: D.DistEnv | None = None, progress: bool = True) -> bool:
+    """Generate ``data.root`` with ``cfg.synth`` (``sdca synth`` settings) when it holds no scene file.
+
+    Returns True when data was generated. Under DDP rank 0 generates and the others wait.
+    """
+    env = env or D.DistEnv()
+    root = Path(cfg.data.root)
+    if any(root.glob("scene_*.h5")) or not cfg.synth:
+        return False
+    made = False
+    if env.is_main:
+        from .data.synthetic import SynthConfig, generate_dataset
+
+        opts = dict(cfg.synth)
+        preset = opts.pop("preset", "default")
+        workers = opts.pop("workers", None)
+        opts = {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
+        try:
+            scfg = SynthConfig.preset(preset, **opts)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"synth: {exc}") from None
+        generate_dataset(root, scfg, workers=workers, progress=progress)
+        made = True
+    D.barrier(env)
+    return made
+
+
+# --------------------------------------------------------------------------------------------------
+# The staged plan
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpochPlan:
+    """What epoch ``epoch`` (global, 0-based) does."""
+
+    epoch: int
+    stage_index: int
+    stage: StageConfig
+    epoch_in_stage: int
+    trainable: tuple[str, ...]
+    lr_epoch: int  #: epochs since the learning-rate schedule (re)started
+    weights: LossWeights
+    track_best: bool
+    last_of_stage: bool
+
+
+def plan_epoch(cfg: TrainConfig, epoch: int) -> EpochPlan:
+    """The stage, trainable branches, loss weights and learning-rate epoch of global ``epoch``."""
+    if not 0 <= epoch < cfg.total_epochs:
+        raise ValueError(f"epoch {epoch} outside the run's {cfg.total_epochs} epochs")
+    start, lr_start = 0, 0
+    for i, s in enumerate(cfg.stages):
+        if s.restart_lr and s.epochs > 0 and start <= epoch:
+            lr_start = start
+        if epoch < start + s.epochs:
+            e = epoch - start
+            trainable = list(s.train)
+            for g, group in enumerate(s.unfreeze):
+                if e >= (g + 1) * s.unfreeze_every:
+                    trainable += [n for n in group if n not in trainable]
+            weights = LossWeights(**{**dataclasses.asdict(cfg.loss), **s.loss})
+            if "bev" in trainable and weights.bev == 0:
+                raise ConfigError(
+                    f"stages.{i} ({s.name!r}) trains the BEV branch but its BEV loss weight is 0"
+                )
+            track = s.track_best if s.track_best is not None else weights.bev > 0
+            return EpochPlan(
+                epoch,
+                i,
+                s,
+                e,
+                tuple(n for n in ("head", "feet", "pose", "bev") if n in trainable),
+                epoch - lr_start,
+                weights,
+                bool(track),
+                e == s.epochs - 1,
+            )
+        start += s.epochs
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+# --------------------------------------------------------------------------------------------------
+# Logging
+# --------------------------------------------------------------------------------------------------
+
+
+class RunLog:
+    """``log.jsonl`` (appended, flushed per record) plus ``steps.csv`` / ``epochs.csv`` (rewritten)."""
+
+    def __init__(self, out_dir: Path, enabled: bool) -> None:
+        self.path = out_dir / "log.jsonl"
+        self.out_dir = out_dir
+        self.enabled = enabled
+        self.records: list[dict[str, Any]] = []
+
+    def restore(self, epoch: int, step: int) -> None:
+        """Keep the records of a resumed run up to its checkpoint (step records with ``step <= step``,
+        epoch records of the ``epoch`` completed epochs — their ``epoch`` field counts from 1) and
+        rewrite the file with them."""
+        if not self.enabled:
+            return
+        kept = []
+        if self.path.is_file():
+            for line in self.path.read_text().splitlines():
+                try:
+                    r = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a line torn by a crash
+                if (r.get("kind") == "step" and r.get("step", 0) <= step) or (
+                    r.get("kind") == "epoch" and r.get("epoch", 0) <= epoch
+                ):
+                    kept.append(r)
+        self.records = kept
+        tmp = self.path.with_name(".log.jsonl.tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        os.replace(tmp, self.path)
+
+    def start_fresh(self) -> None:
+        if self.enabled:
+            self.records = []
+            self.path.write_text("")
+
+    def append(self, record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        self.records.append(record)
+        with self.path.open("a") as fh:
+            fh.write(json.dumps(record) + "\n")
+            fh.flush()
+
+    def write_csv(self) -> None:
+        if not self.enabled:
+            return
+        import csv
+
+        for kind, name in (("step", "steps.csv"), ("epoch", "epochs.csv")):
+            rows = [r for r in self.records if r.get("kind") == kind]
+            cols: list[str] = []
+            for r in rows:
+                cols += [k for k in r if k not in cols]
+            tmp = self.out_dir / f".{name}.tmp"
+            with tmp.open("w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=cols)
+                w.writeheader()
+                w.writerows(rows)
+            os.replace(tmp, self.out_dir / name)
+
+
+# --------------------------------------------------------------------------------------------------
+# Trainer
+# --------------------------------------------------------------------------------------------------
+
+
+def _batch_to(batch: Mapping[str, Tensor], device: torch.device) -> dict[str, Tensor]:
+    nb = device.type == "cuda"
+    return {k: v.to(device, non_blocking=nb) for k, v in batch.items()}
+
+
+class Trainer:
+    """One training run of :class:`~sdca_models.config.TrainConfig` (see the module docstring).
+
+    Args:
+        cfg: the run's configuration.
+        resume: continue from ``out_dir/last.pt`` (error when it is missing or unreadable).
+        env: the distributed environment (default: :func:`sdca_models.distributed.init_distributed`).
+        progress: show tqdm bars (default ``cfg.log.progress``); only rank 0 shows them.
+
+    Example:
+        >>> summary = Trainer(load_config("configs/bevnet-small.toml")).fit()  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        *,
+        resume: bool = False,
+        env: D.DistEnv | None = None,
+        progress: bool | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.out = Path(cfg.out_dir)
+        self.env = env or D.init_distributed(cfg.runtime.device)
+        self.device = self.env.device
+        self.progress = cfg.log.progress if progress is None else bool(progress)
+        self.resume = resume
+        rt = cfg.runtime
+        if rt.num_threads:
+            torch.set_num_threads(rt.num_threads)
+        self.amp = rt.amp if self.device.type == "cuda" else "off"
+        if rt.amp != "off" and self.device.type != "cuda" and self.env.is_main:
+            warnings.warn(
+                f"runtime.amp={rt.amp!r} ignored on {self.device}: CPU training stays float32", stacklevel=2
+            )
+        if cfg.data.batch_size % self.env.world_size:
+            raise ConfigError(
+                f"data.batch_size={cfg.data.batch_size} (the global batch) must be a multiple of the "
+                f"{self.env.world_size} ranks"
+            )
+        self.per_rank_batch = cfg.data.batch_size // self.env.world_size
+        self.log = RunLog(self.out, self.env.is_main)
+
+    # -- setup -------------------------------------------------------------------------------------
+    def _setup(self) -> dict[str, Any] | None:
+        cfg, env = self.cfg, self.env
+        ckpt = None
+        if self.resume:
+            last = self.out / "last.pt"
+            ckpt = load_checkpoint(last)
+            if ckpt["kind"] != "full":
+                raise CheckpointError(f"{last}: a weights-only snapshot cannot be resumed")
+            diff = [k for k in config_diff(ckpt["config"], config_to_dict(cfg)) if k not in _RESUME_NEUTRAL]
+            if diff and env.is_main:
+                warnings.warn(
+                    f"resuming {last} with a config that differs in {diff}: the run continues with the new "
+                    "values and is no longer bit-for-bit the original",
+                    stacklevel=3,
+                )
+        if env.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+        D.barrier(env)
+        seed_everything(cfg.seed)
+        model = build_model(cfg)
+        if cfg.runtime.channels_last:
+            model = model.to(memory_format=torch.channels_last)
+        model.to(self.device)
+        if env.distributed and cfg.runtime.sync_bn:
+            model = D.convert_sync_batchnorm(model, env)
+        self.model: BEVNet = model
+        o = cfg.optim
+        self.optimizer = torch.optim.AdamW(
+            model.parameters(), lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay
+        )
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp == "fp16")
+        self.train_ds, self.val_ds = build_datasets(cfg)
+        self.sampler = D.EpochSampler(
+            len(self.train_ds),
+            rank=env.rank,
+            world_size=env.world_size,
+            shuffle=True,
+            seed=cfg.seed,
+            flip_probability=cfg.data.hflip,
+        )
+        per_rank = self.sampler.num_samples
+        self.steps_per_epoch = (
+            per_rank // self.per_rank_batch
+            if cfg.data.drop_last
+            else math.ceil(per_rank / self.per_rank_batch)
+        )
+        if self.steps_per_epoch < 1:
+            raise ConfigError(
+                f"data.batch_size={cfg.data.batch_size} is larger than the {len(self.train_ds)} training "
+                "images (with drop_last): no step per epoch"
+            )
+        # Fresh runs draw dropout from a rank-specific stream; resumed runs restore the saved one.
+        seed_everything(cfg.seed + 1 + env.rank)
+        self.state = {
+            "epoch": 0,
+            "step": 0,
+            "step_in_epoch": 0,
+            "epoch_sums": {},
+            "best": None,
+            "wall_time_s": 0.0,
+            "train_time_s": 0.0,
+            "finished": False,
+        }
+        if ckpt is not None:
+            self._restore(ckpt)
+            self.log.restore(self.state["epoch"], self.state["step"])
+        else:
+            self.log.start_fresh()
+        return ckpt
+
+    def _restore(self, ckpt: Mapping[str, Any]) -> None:
+        try:
+            self.model.load_state_dict(ckpt["model"])
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as exc:
+            raise CheckpointError(
+                f"{self.out / 'last.pt'}: does not fit this model/optimizer: {exc}"
+            ) from None
+        if ckpt.get("scaler"):
+            self.scaler.load_state_dict(ckpt["scaler"])
+        self.state.update(ckpt["progress"])
+        ranks = ckpt["rng"].get("ranks", [])
+        if len(ranks) == self.env.world_size:
+            set_rng_state(ranks[self.env.rank])
+        elif self.env.is_main:
+            warnings.warn(
+                f"checkpoint holds RNG states of {len(ranks)} ranks, this run has {self.env.world_size}: "
+                "dropout streams are reseeded (the data order is unaffected)",
+                stacklevel=3,
+            )
+
+    # -- checkpoints -------------------------------------------------------------------------------
+    def _progress(self) -> dict[str, Any]:
+        s = dict(self.state)
+        s["epoch_sums"] = dict(s["epoch_sums"])
+        return s
+
+    def _checkpoint(self, kind: str = "full") -> dict[str, Any]:
+        cfg_model = self.model.config.to_dict()
+        state: dict[str, Any] = {
+            "format": FORMAT,
+            "kind": kind,
+            "config": config_to_dict(self.cfg),
+            "model_config": cfg_model,
+            "model": self.model.state_dict(),
+            "progress": self._progress(),
+            "torch_version": str(torch.__version__),  # TorchVersion is no primitive
+        }
+        if kind == "full":
+            state["optimizer"] = self.optimizer.state_dict()
+            state["scheduler"] = {
+                "lr": float(self.optimizer.param_groups[0]["lr"]),
+                "gamma": self.cfg.optim.gamma,
+            }
+            state["scaler"] = self.scaler.state_dict() if self.scaler.is_enabled() else {}
+        return state
+
+    def save(self, names: Sequence[str] = ("last.pt",), kind: str = "full") -> None:
+        """Write a checkpoint (rank 0 writes, every rank contributes its RNG state)."""
+        rngs = D.all_gather_objects(rng_state(), self.env)
+        if self.env.is_main:
+            state = self._checkpoint(kind)
+            if kind == "full":
+                state["rng"] = {"world_size": self.env.world_size, "ranks": rngs}
+            for name in names:
+                atomic_save(state, self.out / name)
+        D.barrier(self.env)
+
+    # -- one step ----------------------------------------------------------------------------------
+    def _set_trainable(self, plan: EpochPlan) -> None:
+        names = set(plan.trainable)
+        for n, module in self.model.branches().items():
+            for p in module.parameters():
+                p.requires_grad_(n in names)
+
+    def _train_mode(self, plan: EpochPlan) -> None:
+        self.model.train()
+        for n, module in self.model.branches().items():
+            if n not in plan.trainable:
+                module.eval()
+
+    def _wrap(self) -> nn.Module:
+        if not self.env.distributed:
+            return self.model
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        ids = [self.device.index] if self.device.type == "cuda" else None
+        return DDP(self.model, device_ids=ids, broadcast_buffers=not self.cfg.runtime.sync_bn)
+
+    def _forward(self, net: nn.Module, batch: Mapping[str, Tensor], teacher: bool) -> dict[str, Tensor]:
+        from .data import camera_from_batch
+
+        image = batch["image"]
+        if self.cfg.runtime.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+        cam = camera_from_batch(batch).to(device=self.device)
+        ctx = (
+            torch.autocast("cuda", dtype=torch.bfloat16 if self.amp == "bf16" else torch.float16)
+            if self.amp != "off"
+            else contextlib.nullcontext()
+        )
+        with ctx:
+            out = net(image, cam, teacher_forcing=teacher)
+        return {k: v.float() for k, v in out.items()}
+
+    def _step(self, net: nn.Module, batch: Mapping[str, Tensor], plan: EpochPlan) -> dict[str, float]:
+        out = self._forward(net, batch, plan.stage.teacher_forcing)
+        if plan.weights.bev == 0:
+            # No gradient through the (frozen, untrained) BEV branch into the encoders and the pose.
+            out["bev_map"] = out["bev_map"].detach()
+        terms = bevnet_loss(out, batch, plan.weights)
+        loss = terms["loss"]
+        if not bool(torch.isfinite(loss)):
+            bad = {k: float(v) for k, v in terms.items()}
+            raise FloatingPointError(
+                f"non-finite loss at step {self.state['step'] + 1} (stage {plan.stage.name!r}, epoch "
+                f"{plan.epoch + 1}): {bad}; the last checkpoint is {self.out / 'last.pt'}"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        values = {k: float(v.detach()) for k, v in terms.items()}
+        if self.cfg.optim.grad_clip > 0:
+            self.scaler.unscale_(self.optimizer)
+            params = [p for p in self.model.parameters() if p.grad is not None]
+            values["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, self.cfg.optim.grad_clip))
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        return values
+
+    # -- validation --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def validate(self, plan: EpochPlan) -> dict[str, float]:
+        """Validation losses (with the epoch's loss weights) and SDCA metrics, mean over the val set."""
+        from sdca_geom import SDCAAccumulator
+
+        from .bevnet import density
+        from .data import camera_from_batch, collate_sdca
+        from .evaluate import score_batch
+
+        env, cfg = self.env, self.cfg
+        self.model.eval()
+        n = len(self.val_ds)
+        mine = list(range(env.rank, n, env.world_size))
+        sums: dict[str, float] = {}
+        acc = SDCAAccumulator()
+        pose_err = {"height_abs": 0.0, "pitch_abs_deg": 0.0}
+        bs = cfg.data.val_batch_size
+        for start in range(0, len(mine), bs):
+            items = [self.val_ds[i] for i in mine[start : start + bs]]
+            batch = _batch_to(collate_sdca(items), self.device)
+            out = self._forward(self.model, batch, cfg.eval.teacher_forcing)
+            terms = bevnet_loss(out, batch, plan.weights)
+            b = len(items)
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * b
+            cam = camera_from_batch(batch)
+            pose_err["height_abs"] += float((out["height"] - cam.height).abs().sum())
+            pose_err["pitch_abs_deg"] += float((out["pitch"] - cam.pitch).abs().sum()) * 180 / math.pi
+            acc.update(score_batch(density(out["bev_map"], plan.weights.magnification), batch, cfg.eval))
+        parts = D.all_gather_objects((sums, pose_err, acc.rows(), len(mine)), env)
+        total = sum(p[3] for p in parts)
+        merged: dict[str, float] = {}
+        for p in parts:
+            for k, v in {**p[0], **p[1]}.items():
+                merged[k] = merged.get(k, 0.0) + v
+        result = {k: v / max(total, 1) for k, v in merged.items()}
+        full = SDCAAccumulator()
+        for p in parts:
+            other = SDCAAccumulator()
+            other._rows = list(p[2])
+            full.merge(other)
+        if len(full):
+            m = full.compute()
+            # "sdca_bev_mse": the protocol's unmagnified map MSE; "bev_mse" is the loss's magnified one.
+            result["sdca_bev_mse"] = m["bev_mse"]
+            for k in ("chamfer", "chamfer_n", "risk_iou", "global_risk_mse", "num_pred", "num_gt"):
+                result[k] = m[k]
+        return result
+
+    # -- the loop ----------------------------------------------------------------------------------
+    def fit(self) -> dict[str, Any]:
+        """Train to the end of the last stage (or a budget); returns the run summary."""
+        from tqdm import tqdm
+
+        from .data import collate_sdca
+
+        cfg, env = self.cfg, self.env
+        self._setup()
+        st = self.state
+        t_start = time.perf_counter()
+        wall0 = st["wall_time_s"]
+
+        def wall() -> float:
+            return wall0 + time.perf_counter() - t_start
+
+        budget_s = cfg.runtime.max_minutes * 60.0
+        status = "finished"
+        net: nn.Module | None = None
+        trainable: tuple[str, ...] | None = None
+        while st["epoch"] < cfg.total_epochs and status == "finished":
+            plan = plan_epoch(cfg, st["epoch"])
+            if plan.trainable != trainable:
+                self._set_trainable(plan)
+                net = None  # DDP registers the parameters that require gradients: rebuild the wrapper
+                net = self._wrap()
+                trainable = plan.trainable
+            lr = cfg.optim.lr * cfg.optim.gamma**plan.lr_epoch
+            for g in self.optimizer.param_groups:
+                g["lr"] = lr
+            self.sampler.set_epoch(plan.epoch)
+            self.sampler.set_start(st["step_in_epoch"] * self.per_rank_batch)
+            loader = DataLoader(
+                self.train_ds,
+                batch_size=self.per_rank_batch,
+                sampler=self.sampler,
+                collate_fn=collate_sdca,
+                num_workers=cfg.data.num_workers,
+                drop_last=cfg.data.drop_last,
+                pin_memory=self.device.type == "cuda",
+                persistent_workers=False,
+                # Its own generator: creating a loader must not draw from the global RNG (dropout's),
+                # or a resumed run, which creates one more loader, would diverge.
+                generator=torch.Generator().manual_seed(cfg.seed + plan.epoch),
+            )
+            self._train_mode(plan)
+            bar = tqdm(
+                total=self.steps_per_epoch,
+                initial=st["step_in_epoch"],
+                leave=False,
+                dynamic_ncols=True,
+                desc=f"{plan.stage.name} epoch {plan.epoch + 1}/{cfg.total_epochs}",
+                disable=not (self.progress and env.is_main),
+                file=sys.stderr,
+            )
+            t_epoch = time.perf_counter()
+            for batch in loader:
+                t0 = time.perf_counter()
+                batch = _batch_to(batch, self.device)
+                values = self._step(net, batch, plan)
+                values = D.all_reduce_mean(values, env)
+                st["train_time_s"] += time.perf_counter() - t0
+                st["step"] += 1
+                st["step_in_epoch"] += 1
+                sums = st["epoch_sums"]
+                for k, v in values.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                sums["_n"] = sums.get("_n", 0.0) + 1
+                if st["step"] % cfg.log.every_steps == 0:
+                    self.log.append(
+                        {
+                            "kind": "step",
+                            "stage": plan.stage.name,
+                            "epoch": plan.epoch + 1,
+                            "step": st["step"],
+                            "lr": lr,
+                            "time_s": round(wall(), 3),
+                            "train_time_s": round(st["train_time_s"], 3),
+                            **values,
+                        }
+                    )
+                bar.update(1)
+                bar.set_postfix(loss=f"{values['loss']:.4g}", bev=f"{values['bev']:.3g}")
+                stop = bool(cfg.runtime.max_steps and st["step"] >= cfg.runtime.max_steps) or bool(
+                    budget_s and wall() >= budget_s
+                )
+                end_of_epoch = st["step_in_epoch"] >= self.steps_per_epoch
+                if stop:
+                    status = "stopped"
+                    if not end_of_epoch:  # the epoch-end checkpoint below covers the other case
+                        st["wall_time_s"] = wall()
+                        self.save()
+                    break
+                if (
+                    cfg.checkpoint.every_steps
+                    and st["step"] % cfg.checkpoint.every_steps == 0
+                    and not end_of_epoch
+                ):
+                    st["wall_time_s"] = wall()
+                    self.save()
+            bar.close()
+            if st["step_in_epoch"] < self.steps_per_epoch:
+                break  # stopped mid-epoch
+            self._end_epoch(plan, lr, time.perf_counter() - t_epoch, wall)
+        st["finished"] = st["epoch"] >= cfg.total_epochs
+        st["wall_time_s"] = wall()
+        if st["finished"]:
+            self.save()
+        self.log.write_csv()
+        if env.is_main and cfg.log.plot:
+            self._plot()
+        summary = {
+            "status": "finished" if st["finished"] else "stopped",
+            "epoch": st["epoch"],
+            "step": st["step"],
+            "best": st["best"],
+            "wall_time_s": st["wall_time_s"],
+            "train_time_s": st["train_time_s"],
+            "out_dir": str(self.out),
+            "world_size": env.world_size,
+        }
+        if env.is_main:
+            tmp = self.out / ".summary.json.tmp"
+            tmp.write_text(json.dumps(summary, indent=2))
+            os.replace(tmp, self.out / "summary.json")
+        return summary
+
+    def _end_epoch(self, plan: EpochPlan, lr: float, epoch_s: float, wall) -> None:
+        cfg, st = self.cfg, self.state
+        sums = st["epoch_sums"]
+        n = max(sums.get("_n", 0.0), 1.0)
+        record: dict[str, Any] = {
+            "kind": "epoch",
+            "stage": plan.stage.name,
+            "epoch": plan.epoch + 1,
+            "step": st["step"],
+            "lr": lr,
+            "trainable": "+".join(plan.trainable),
+        }
+        record.update({f"train/{k}": v / n for k, v in sums.items() if k != "_n"})
+        val = self.validate(plan)
+        record.update({f"val/{k}": v for k, v in val.items()})
+        st["epoch"] += 1
+        st["step_in_epoch"] = 0
+        st["epoch_sums"] = {}
+        names = ["last.pt"]
+        improved = False
+        key = cfg.checkpoint.best_metric
+        if plan.track_best and key in val and math.isfinite(val[key]):
+            best = st["best"]
+            better = best is None or (
+                val[key] < best["value"] if cfg.checkpoint.best_mode == "min" else val[key] > best["value"]
+            )
+            if better:
+                st["best"] = {"metric": key, "value": float(val[key]), "epoch": plan.epoch + 1}
+                names.append("best.pt")
+                improved = True
+        st["wall_time_s"] = wall()
+        record.update(
+            {
+                "time_s": round(st["wall_time_s"], 3),
+                "train_time_s": round(st["train_time_s"], 3),
+                "epoch_time_s": round(epoch_s, 3),
+                "best": improved,
+            }
+        )
+        self.log.append(record)
+        self.save(names)
+        k = cfg.checkpoint.snapshot_every_epochs
+        if k and (plan.epoch + 1) % k == 0:
+            self.save([f"epoch_{plan.epoch + 1:04d}.pt"], kind="weights")
+        self.log.write_csv()
+        if plan.last_of_stage and self.env.is_main and cfg.log.plot:
+            self._plot()
+
+    def _plot(self) -> None:
+        try:
+            from .viz import plot_training_log
+
+            plot_training_log(self.log.records, self.out / "loss_curves.png")
+        except Exception as exc:  # a plot must never cost a run
+            warnings.warn(f"could not draw loss curves: {exc}", stacklevel=2)
+
+
+def train(cfg: TrainConfig, *, resume: bool = False, progress: bool | None = None) -> dict[str, Any]:
+    """Run :class:`Trainer` (joining the torchrun process group when there is one); the summary."""
+    env = D.init_distributed(cfg.runtime.device)
+    try:
+        ensure_data(cfg, env, progress=cfg.log.progress if progress is None else progress)
+        return Trainer(cfg, resume=resume, env=env, progress=progress).fit()
+    finally:
+        D.destroy()
+
+
+def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[BEVNet, dict[str, Any]]:
+    """The BEV-Net stored in a checkpoint (full or weights-only), in eval mode, and the checkpoint."""
+    ckpt = load_checkpoint(path, map_location="cpu")
+    try:
+        mcfg = BEVNetConfig.from_dict(dict(ckpt["model_config"]))
+        model = BEVNet(mcfg)
+        model.load_state_dict(ckpt["model"])
+    except (TypeError, ValueError, RuntimeError, KeyError) as exc:
+        raise CheckpointError(f"{path}: the stored model does not build or load: {exc}") from None
+    return model.to(device).eval(), ckpt
+
+
+def config_of_checkpoint(ckpt: Mapping[str, Any]) -> TrainConfig:
+    """The :class:`TrainConfig` stored in a checkpoint."""
+    return config_from_dict(ckpt["config"])

@@ -1,0 +1,262 @@
+# ruff: noqa: NPY002  (the legacy global numpy generator is what the RNG capture must cover)
+"""Checkpoints: atomic writes, crash during a save, clear errors on bad files, RNG capture, and
+resume == an uninterrupted run, bit for bit (tiny model, tiny synthetic data)."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import sdca_models.checkpoint as ck
+from sdca_models.checkpoint import CheckpointError, atomic_save, load_checkpoint, rng_state, set_rng_state
+from sdca_models.config import config_from_dict
+from sdca_models.train import Trainer
+
+TIME_KEYS = {"time_s", "train_time_s", "epoch_time_s"}
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    from sdca_models.data.synthetic import SynthConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("tinydata")
+    cfg = SynthConfig(
+        image_size=(64, 96), num_scenes=2, images_per_scene=8, people_range=(1, 12), seed=3, compression=None
+    )
+    generate_dataset(root, cfg, workers=1, progress=False)
+    return root
+
+
+def tiny_config(data: Path, out: Path, **runtime) -> dict:
+    return {
+        "seed": 5,
+        "out_dir": str(out),
+        "data": {"root": str(data), "batch_size": 2, "hflip": 0.5},
+        "model": {"preset": "bevnet-tiny"},  # pose_dropout 0.2: dropout draws from the global RNG
+        "stages": [
+            {"name": "pretrain", "epochs": 1, "train": ["head", "feet", "pose"], "loss": {"bev": 0.0}},
+            {"name": "bev", "epochs": 1, "train": ["bev"], "teacher_forcing": True},
+            {"name": "joint", "epochs": 2, "train": ["bev"], "unfreeze": [["pose", "head", "feet"]]},
+        ],
+        "log": {"progress": False, "plot": False},
+        "runtime": {"device": "cpu", **runtime},
+    }
+
+
+def run(data: Path, out: Path, resume: bool = False, **runtime) -> dict:
+    cfg = config_from_dict(tiny_config(data, out, **runtime))
+    return Trainer(cfg, resume=resume).fit()
+
+
+def records(out: Path) -> list[dict]:
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k not in TIME_KEYS} for r in rows]
+
+
+def assert_same_state(a: dict, b: dict) -> None:
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), f"model tensor {k} differs"
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert sa.keys() == sb.keys()
+    for i in sa:
+        for k in sa[i]:
+            assert torch.equal(sa[i][k], sb[i][k]), f"optimizer state {i}/{k} differs"
+    assert a["optimizer"]["param_groups"][0]["lr"] == b["optimizer"]["param_groups"][0]["lr"]
+    for k in ("epoch", "step", "step_in_epoch", "epoch_sums", "best", "finished"):
+        assert a["progress"][k] == b["progress"][k], k
+
+
+# --------------------------------------------------------------------------------------------------
+# atomic_save / load_checkpoint
+# --------------------------------------------------------------------------------------------------
+
+
+def _ckpt(value: float) -> dict:
+    return {
+        "format": ck.FORMAT,
+        "kind": "weights",
+        "config": {"seed": 0},
+        "model_config": {},
+        "model": {"w": torch.full((3,), value)},
+        "progress": {"epoch": 1},
+    }
+
+
+class TestAtomicSave:
+    def test_round_trip(self, tmp_path):
+        p = atomic_save(_ckpt(1.5), tmp_path / "a.pt")
+        d = load_checkpoint(p)
+        assert torch.equal(d["model"]["w"], torch.full((3,), 1.5))
+        assert sorted(os.listdir(tmp_path)) == ["a.pt"]
+
+    def test_crash_mid_save_keeps_previous(self, tmp_path, monkeypatch):
+        path = tmp_path / "last.pt"
+        atomic_save(_ckpt(1.0), path)
+        before = path.read_bytes()
+        real_save = torch.save
+
+        def torn_save(obj, fh, *a, **k):
+            real_save(obj, fh, *a, **k)
+            fh.truncate(57)  # half a file on disk, then the process "dies"
+            raise KeyboardInterrupt("simulated crash during the write")
+
+        monkeypatch.setattr(ck.torch, "save", torn_save)
+        with pytest.raises(KeyboardInterrupt):
+            atomic_save(_ckpt(2.0), path)
+        monkeypatch.undo()
+        assert path.read_bytes() == before
+        assert torch.equal(load_checkpoint(path)["model"]["w"], torch.full((3,), 1.0))
+        assert sorted(os.listdir(tmp_path)) == ["last.pt"]  # the torn temp file was removed
+
+    def test_killed_before_replace_leaves_previous(self, tmp_path, monkeypatch):
+        path = tmp_path / "last.pt"
+        atomic_save(_ckpt(1.0), path)
+
+        def dead_replace(src, dst):
+            raise SystemExit("killed between fsync and rename")
+
+        monkeypatch.setattr(ck.os, "replace", dead_replace)
+        with pytest.raises(SystemExit):
+            atomic_save(_ckpt(2.0), path)
+        monkeypatch.undo()
+        assert torch.equal(load_checkpoint(path)["model"]["w"], torch.full((3,), 1.0))
+
+
+class TestLoadErrors:
+    def test_missing(self, tmp_path):
+        with pytest.raises(CheckpointError, match="no such checkpoint"):
+            load_checkpoint(tmp_path / "nope.pt")
+
+    def test_empty(self, tmp_path):
+        (tmp_path / "e.pt").write_bytes(b"")
+        with pytest.raises(CheckpointError, match="empty file"):
+            load_checkpoint(tmp_path / "e.pt")
+
+    def test_truncated(self, tmp_path):
+        p = atomic_save(_ckpt(1.0), tmp_path / "t.pt")
+        p.write_bytes(p.read_bytes()[:200])
+        with pytest.raises(CheckpointError, match=r"t\.pt.*truncated or corrupt"):
+            load_checkpoint(p)
+
+    def test_garbage(self, tmp_path):
+        (tmp_path / "g.pt").write_bytes(os.urandom(1000))
+        with pytest.raises(CheckpointError, match="truncated or corrupt"):
+            load_checkpoint(tmp_path / "g.pt")
+
+    def test_pickled_object_refused(self, tmp_path):
+        from collections import OrderedDict  # not a forbidden object, but Path (a class) is
+
+        torch.save({"format": ck.FORMAT, "obj": OrderedDict(p=Path("x"))}, tmp_path / "f.pt")
+        with pytest.raises(CheckpointError, match=r"weights_only.*Unsupported global.*Path"):
+            load_checkpoint(tmp_path / "f.pt")
+
+    def test_not_sdca(self, tmp_path):
+        torch.save({"state_dict": {}}, tmp_path / "x.pt")
+        with pytest.raises(CheckpointError, match="not an sdca checkpoint"):
+            load_checkpoint(tmp_path / "x.pt")
+
+    def test_missing_keys(self, tmp_path):
+        d = _ckpt(1.0)
+        d["kind"] = "full"
+        torch.save(d, tmp_path / "m.pt")
+        with pytest.raises(CheckpointError, match=r"lacks key\(s\) \['optimizer', 'rng'\]"):
+            load_checkpoint(tmp_path / "m.pt")
+
+
+class TestRNG:
+    def test_round_trip_through_file(self, tmp_path):
+        torch.manual_seed(1)
+        np.random.seed(2)
+        random.seed(3)
+        np.random.standard_normal()  # leaves a cached gaussian in numpy's state
+        state = rng_state()
+        atomic_save(
+            {
+                "format": ck.FORMAT,
+                "kind": "weights",
+                "config": {},
+                "model_config": {},
+                "model": {},
+                "progress": {},
+                "rng": state,
+            },
+            tmp_path / "r.pt",
+        )
+        first = (torch.rand(5), np.random.standard_normal(4), [random.random() for _ in range(3)])
+        set_rng_state(load_checkpoint(tmp_path / "r.pt")["rng"])  # loaded with weights_only=True
+        second = (torch.rand(5), np.random.standard_normal(4), [random.random() for _ in range(3)])
+        assert torch.equal(first[0], second[0])
+        assert np.array_equal(first[1], second[1])
+        assert first[2] == second[2]
+
+
+# --------------------------------------------------------------------------------------------------
+# Resume equals an uninterrupted run
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+class TestResume:
+    @pytest.fixture(scope="class")
+    @classmethod
+    def reference(cls, tiny_data, tmp_path_factory) -> Path:
+        out = tmp_path_factory.mktemp("uninterrupted")
+        s = run(tiny_data, out)
+        assert s["status"] == "finished" and s["step"] == 20
+        return out
+
+    @pytest.mark.parametrize("stop", [7, 10], ids=["mid-epoch", "stage-boundary"])
+    def test_bit_for_bit(self, tiny_data, tmp_path, reference, stop):
+        out = tmp_path / "run"
+        s = run(tiny_data, out, max_steps=stop)
+        assert s["status"] == "stopped" and s["step"] == stop
+        mid = load_checkpoint(out / "last.pt")
+        assert mid["progress"]["step"] == stop and not mid["progress"]["finished"]
+        s2 = run(tiny_data, out, resume=True)
+        assert s2["status"] == "finished" and s2["step"] == 20
+        assert_same_state(load_checkpoint(reference / "last.pt"), load_checkpoint(out / "last.pt"))
+        assert records(reference) == records(out)  # the log was cut back and continued identically
+
+    def test_seed_reproducible_and_matters(self, tiny_data, tmp_path, reference):
+        a = load_checkpoint(reference / "last.pt")["model"]
+        cfg = tiny_config(tiny_data, tmp_path / "other-seed", max_steps=3)
+        cfg["seed"] = 6
+        Trainer(config_from_dict(cfg)).fit()
+        b = load_checkpoint(tmp_path / "other-seed" / "last.pt")["model"]
+        assert any(not torch.equal(a[k], b[k]) for k in a)
+
+    def test_resume_of_bad_checkpoint_is_clear(self, tiny_data, tmp_path):
+        out = tmp_path / "bad"
+        out.mkdir()
+        (out / "last.pt").write_bytes(b"\x00" * 64)
+        with pytest.raises(CheckpointError, match=r"last\.pt"):
+            run(tiny_data, out, resume=True)
+        with pytest.raises(CheckpointError, match="no such checkpoint"):
+            run(tiny_data, tmp_path / "empty", resume=True)
+
+    def test_crash_during_save_then_resume(self, tiny_data, tmp_path, reference, monkeypatch):
+        out = tmp_path / "crash"
+        run(tiny_data, out, max_steps=5)  # end of epoch 1: a good last.pt
+        good = (out / "last.pt").read_bytes()
+        real_save = torch.save
+        calls = {"n": 0}
+
+        def dying_save(obj, fh, *a, **k):
+            calls["n"] += 1
+            real_save(obj, fh, *a, **k)
+            fh.truncate(100)
+            raise KeyboardInterrupt("killed while writing")
+
+        monkeypatch.setattr(ck.torch, "save", dying_save)
+        with pytest.raises(KeyboardInterrupt):
+            run(tiny_data, out, resume=True, max_steps=7)
+        monkeypatch.undo()
+        assert calls["n"] == 1 and (out / "last.pt").read_bytes() == good
+        run(tiny_data, out, resume=True)
+        assert_same_state(load_checkpoint(reference / "last.pt"), load_checkpoint(out / "last.pt"))
