@@ -81,16 +81,80 @@ def _depth_floor(dtype: torch.dtype) -> float:
 def _project(homography: Tensor, dsize: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
     """Apply ``(..., 3, 3)`` destination->source homographies to the pixel grid of ``dsize``.
 
-    Returns the homogeneous ``(X, Y, w)``, each ``(..., H_d, W_d)``.
+    Returns the homogeneous ``(X, Y, w)``: ``X`` is ``(..., H_d, W_d)``; ``Y`` and ``w`` are
+    ``(..., H_d, 1)`` when the first column is ``(·, 0, 0)`` for every matrix (the separable case of
+    ``_I H_B`` and ``_B H_I``: the source row and the depth depend on the destination row only), else
+    ``(..., H_d, W_d)``. Row-shaped tensors make every row quantity below ``W_d`` times cheaper.
     """
     Hd, Wd = dsize
     ub = torch.arange(Wd, dtype=homography.dtype, device=homography.device)
     vb = torch.arange(Hd, dtype=homography.dtype, device=homography.device).unsqueeze(-1)
     h = homography[..., None, None, :, :]
     X = h[..., 0, 0] * ub + (h[..., 0, 1] * vb + h[..., 0, 2])
-    Y = h[..., 1, 0] * ub + (h[..., 1, 1] * vb + h[..., 1, 2])
-    w = h[..., 2, 0] * ub + (h[..., 2, 1] * vb + h[..., 2, 2])
+    Y = h[..., 1, 1] * vb + h[..., 1, 2]
+    w = h[..., 2, 1] * vb + h[..., 2, 2]
+    if not bool((homography[..., 1:, 0] == 0).all()):
+        Y = Y + h[..., 1, 0] * ub
+        w = w + h[..., 2, 0] * ub
     return X, Y, w
+
+
+def _taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.dtype):
+    """The two linear-interpolation taps along one axis: ``(j0, j1), (w0, w1)``, each shaped like coord.
+
+    ``coord`` lies in ``[-1, size]`` (clamped: beyond it every tap is outside anyway). Taps outside
+    ``[0, size)`` get weight 0 (and zero derivative) and a clamped, valid index: grid_sample's zero
+    padding without a padded copy. Weights come in ``dtype``, indices in ``index_dtype``.
+    """
+    c0 = torch.floor(coord.detach())
+    frac = (coord - c0).to(dtype)  # differentiable in coord (floor has zero derivative)
+    i0 = c0.to(index_dtype)  # in [-1, size]
+    i1 = i0 + 1
+    j0, j1 = i0.clamp(0, size - 1), i1.clamp(0, size - 1)
+    return (j0, j1), ((1 - frac) * (i0 == j0), frac * (i1 == j1))
+
+
+def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
+    """``(B, R, K)`` from a contiguous ``(B, K, R)`` buffer ``x``, by B two-dimensional transposes.
+
+    A 2-D transposed copy takes ATen's cache-blocked path, about 1.6x faster here than the generic
+    permuted copy of the 4-D tensor.
+    """
+    src = x.reshape(B, K, R)
+    out = torch.empty(B, R, K, dtype=x.dtype, device=x.device)
+    for b in range(B):
+        out[b].copy_(src[b].t())
+    return out
+
+
+class _PixelRows(torch.autograd.Function):
+    """Contiguous NCHW ``(B, C, H, W)`` -> ``(B·H·W, C)`` pixel rows, and the transpose back for grads."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        B, C, H, W = x.shape
+        ctx.shape = (B, C, H, W)
+        return _transpose_rows(x, B, H * W, C).view(B * H * W, C)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        B, C, H, W = ctx.shape
+        return _transpose_rows(grad.contiguous(), B, C, H * W).view(B, C, H, W)
+
+
+def _pixel_rows(features: Tensor) -> Tensor:
+    """The ``(B·H·W, C)`` table of pixel rows of C contiguous values that embedding_bag gathers from.
+
+    A view for channels-last input. A strided table (B = 1 makes the reshape of NCHW a transposed view)
+    would send embedding_bag down a path over 10x slower, so other layouts are copied.
+    """
+    B, C, H, W = features.shape
+    rows = features.permute(0, 2, 3, 1)
+    if rows.is_contiguous():
+        return rows.reshape(B * H * W, C)
+    if features.is_contiguous() and features.device.type == "cpu":
+        return _PixelRows.apply(features)
+    return rows.reshape(B * H * W, C).contiguous()
 
 
 def _sample(
@@ -98,45 +162,28 @@ def _sample(
 ) -> Tensor:
     """Bilinear sampling of ``features (B, C, H, W)`` at ``(X / w, Y / w)``; zero where ``w ≤ min_depth``.
 
-    ``X, Y, w``: ``(B, M, H_d, W_d)`` in the geometry dtype. Returns ``(B, M, C, H_d, W_d)`` in the dtype
-    of ``features``, a view of a ``(B, M, H_d, W_d, C)`` tensor.
+    ``X``: ``(B, M, H_d, W_d)``; ``Y, w``: the same or row-shaped ``(B, M, H_d, 1)``; geometry dtype.
+    Returns ``(B, M, C, H_d, W_d)`` in the dtype of ``features``, a view of ``(B, M, H_d, W_d, C)``.
     """
     B, C, H, W = features.shape
-    _, M, Hd, Wd = w.shape
+    _, M, Hd, Wd = X.shape
     thr = max(float(min_depth), _depth_floor(grad_dtype))
     front = w > thr
-    w_safe = torch.where(front, w, torch.ones_like(w))
-    u = X / w_safe
-    v = Y / w_safe
-    # Pixels whose four taps all fall outside the image read zero; excluding them here also keeps the
-    # integer conversion below in range. NaN compares false, so it can never leak through.
-    valid = front & (u > -1) & (u < W) & (v > -1) & (v < H)
-    zero = torch.zeros_like(u)
-    u = torch.where(valid, u, zero)
-    v = torch.where(valid, v, zero)
-    u0f = torch.floor(u.detach())
-    v0f = torch.floor(v.detach())
-    au = u - u0f  # differentiable in u; floor has zero derivative
-    av = v - v0f
-    u0 = u0f.to(torch.int64)
-    v0 = v0f.to(torch.int64)
-    base = torch.arange(B, device=w.device, dtype=torch.int64).view(B, 1, 1, 1) * (H * W)
-    idx, wts = [], []
-    for dv, fv_ in ((0, 1 - av), (1, av)):
-        vv = v0 + dv
-        in_v = valid & (vv >= 0) & (vv < H)
-        row = base + vv.clamp(0, H - 1) * W
-        for du, fu_ in ((0, 1 - au), (1, au)):
-            uu = u0 + du
-            inb = in_v & (uu >= 0) & (uu < W)
-            idx.append(row + uu.clamp(0, W - 1))
-            # Out-of-image taps point at a real row with weight exactly 0 (and zero derivative), which
-            # is grid_sample's zero padding without a padded copy of the features.
-            wts.append(fu_ * fv_ * inb.to(fu_.dtype))
-    idx_t = torch.stack(idx, dim=-1).reshape(-1, 4)
-    wts_t = torch.stack(wts, dim=-1).reshape(-1, 4).to(features.dtype)
-    table = features.permute(0, 2, 3, 1).reshape(B * H * W, C)  # a view for channels-last input
-    out = F.embedding_bag(idx_t, table, mode="sum", per_sample_weights=wts_t)
+    w_safe = torch.where(front, w, 1.0)
+    # Clamping to [-1, size] keeps the integer conversion in range; pixels not in front go to -1, where
+    # both taps are outside. X and Y are finite (checked homographies), so no NaN can arise.
+    u = torch.where(front, X / w_safe, -1.0).clamp(-1, W)
+    v = torch.where(front, Y / w_safe, -1.0).clamp(-1, H)
+    itype = torch.int32 if B * H * W < 2**31 else torch.int64
+    (u0, u1), (wu0, wu1) = _taps(u, W, features.dtype, itype)
+    (v0, v1), (wv0, wv1) = _taps(v, H, features.dtype, itype)
+    base = torch.arange(B, device=X.device, dtype=itype).view(B, 1, 1, 1) * (H * W)
+    r0, r1 = v0 * W + base, v1 * W + base  # row-shaped in the separable case
+    # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
+    idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)
+    wts = torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
+    table = _pixel_rows(features)
+    out = F.embedding_bag(idx, table, mode="sum", per_sample_weights=wts)
     return out.view(B, M, Hd, Wd, C).permute(0, 1, 4, 2, 3)
 
 
@@ -202,12 +249,27 @@ def _camera(
     gdt = _geometry_dtype(features.device)
     h, th, fu_, fv_, uc_, vc_ = (t.to(gdt).expand(B) for t in tensors)
     check_finite(height=h, pitch=th, fu=fu_, fv=fv_, uc=uc_, vc=vc_)
-    check_positive(fu=fu_, fv=fv_)
+    # vc > 0 keeps the BEV scale s = (2 vc / H_B) h / (sin θ (vc cos θ + fv sin θ)) finite and positive.
+    check_positive(fu=fu_, fv=fv_, vc=vc_)
     ph, _ = plane_heights_tensor(plane_heights, B, gdt, h.device, name="plane_heights")
     check_finite(plane_heights=ph)
     h = h.clamp(min=HEIGHT_MIN)
     th = th.clamp(PITCH_MIN, PITCH_MAX)
     return cdt, h, th, fu_, fv_, uc_, vc_, ph
+
+
+#: Homography entries must stay below this magnitude, so that the projected coordinates are finite.
+_MAX_ENTRY = 1e100
+
+
+def _check_matrices(Hm: Tensor, name: str | None = None) -> None:
+    ok = torch.isfinite(Hm).all() & (Hm.abs() < _MAX_ENTRY).all()
+    if not bool(ok):
+        what = name or "the camera arguments give a homography that"
+        raise ValueError(
+            f"{what} must be finite with entries below {_MAX_ENTRY:g} in magnitude"
+            + ("" if name else " (check the intrinsics and plane heights)")
+        )
 
 
 def _ihb(h, th, fu, fv, uc, vc, ph, bev_size) -> Tensor:
@@ -278,7 +340,7 @@ def warp_homography(
         raise ValueError(f"homography is on {homography.device} but features are on {features.device}")
     if homography.dim() == 4 and homography.shape[1] == 0:
         raise ValueError("homography must hold at least one matrix per image, got M = 0")
-    check_finite(homography=homography)
+    _check_matrices(homography, "homography")
     if not isinstance(min_depth, int | float) or isinstance(min_depth, bool) or not math.isfinite(min_depth):
         raise ValueError(f"min_depth must be a finite number, got {min_depth!r}")
     size = bev_size_tuple(dsize, name="dsize")
@@ -351,7 +413,9 @@ def bev_warp(
     )
     if ph.dim() == 2 and ph.shape[1] == 0:
         raise ValueError("plane_heights must hold at least one plane height, got an empty group")
-    X, Y, w = _project(_ihb(h, th, fu_, fv_, uc_, vc_, ph, size), size)
+    Hm = _ihb(h, th, fu_, fv_, uc_, vc_, ph, size)
+    _check_matrices(Hm)
+    X, Y, w = _project(Hm, size)
     return _sample(features, X, Y, w, cdt)
 
 
@@ -404,6 +468,7 @@ def image_warp(
     Hm = _h._BHI(c(h), hp, c(torch.cos(th)), c(torch.sin(th)), c(fu_), c(fv_), c(uc_), c(vc_), bsize)
     # The third coordinate of _B H_I (u, v, 1) is 1 / depth: positive exactly where the ray meets the
     # plane in front of the camera.
+    _check_matrices(Hm)
     X, Y, w = _project(Hm, isize)
     return _sample(bev_maps, X, Y, w, cdt)[:, 0]
 

@@ -18,6 +18,7 @@ COMMANDS = [
     "train",
     "evaluate",
     "model_info",
+    "bench",
 ]
 
 

@@ -332,6 +332,10 @@ class TestBevWarp:
             g.bev_warp(f, 5.0, 0.5, -10.0, 10.0)
         with pytest.raises(ValueError, match="plane_heights"):
             g.bev_warp(f, 5.0, 0.5, 10.0, 10.0, plane_heights=(0.0, float("inf")))
+        with pytest.raises(ValueError, match="vc"):
+            g.bev_warp(f, 5.0, 0.5, 10.0, 10.0, 8.0, -6.0)
+        with pytest.raises(ValueError, match="homography"):
+            g.bev_warp(f.double(), 5.0, 0.5, 1e200, 10.0)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -390,6 +394,10 @@ class TestWarpHomography:
         bad[0, 0, 0] = float("nan")
         with pytest.raises(ValueError, match="homography"):
             g.warp_homography(x, bad, (7, 9))
+        big = eye.double().clone()
+        big[0, 0, 0] = 1e120
+        with pytest.raises(ValueError, match="homography"):
+            g.warp_homography(x.double(), big, (7, 9))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,0 +1,471 @@
+"""Benchmark of :func:`sdca_geom.bev_warp` against the generic warps, on the CPU (issue 3).
+
+Workloads, float32, torch's default threads:
+
+* ``bevnet``: the BEV-Net workload — B = 8, C = 512, a 48×64 stride-8 feature map of a 384×512 image, the
+  9-plane group (the 8 head planes 1.1…1.8 m and the ground), BEV 48×64;
+* ``small``: B = 1, C = 64, otherwise the same.
+
+Methods, each timed forward (under ``torch.no_grad``) and forward+backward (gradients for the features
+and the pose or grid; the output gradient has the output's own layout):
+
+* ``sdca bev_warp``: the function under test, end to end from the pose (homographies included);
+* ``grid_sample (grids concatenated)``: one ``grid_sample`` over a precomputed (B, M·H_B, W_B, 2) grid;
+* ``grid_sample (input expanded)``: the input repeated M times, (B·M, H_B, W_B, 2) grid;
+* ``kornia warp_perspective per plane``: M calls with the source→BEV matrices (no depth test);
+* ``naive gather loop``: per plane, advanced indexing of the four corners and a weighted sum;
+* ``memory floor``: allocating and filling a tensor of the output's size (forward only).
+
+Timing: every method is measured in rounds (round-robin, so a load change on a shared machine hits all
+methods alike); each sample is ``torch.utils.benchmark.Timer.timeit(n)`` with ``n`` chosen for ≥ 50 ms,
+and the table reports the median over the samples. Peak memory of the forward is read from the
+PyTorch profiler's CPU allocator records (``profile_memory=True``: the maximum over the region of the
+bytes the c10 allocator holds, minus what it held before), which counts every tensor and kernel workspace
+allocated through PyTorch.
+
+Usage: ``python benchmarks/bench_warp.py [--quick] [--no-write]`` or ``sdca bench warp [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch.utils import benchmark
+
+import sdca_geom as g
+
+MARK_BEGIN = "<!-- bench_warp:begin -->"
+MARK_END = "<!-- bench_warp:end -->"
+
+WORKLOADS = {
+    "bevnet": dict(B=8, C=512, H=48, W=64),
+    "small": dict(B=1, C=64, H=48, W=64),
+}
+PLANES = (*g.HEAD_PLANE_HEIGHTS, 0.0)
+OURS = "sdca bev_warp"
+FLOOR = "memory floor (alloc + fill)"
+GS_CAT = "grid_sample, grids concatenated"
+GS_EXP = "grid_sample, input expanded"
+KORNIA = "kornia warp_perspective per plane"
+NAIVE = "naive per-plane gather loop"
+
+
+# --------------------------------------------------------------------------------------------------
+# The problem and the methods.
+# --------------------------------------------------------------------------------------------------
+
+
+def make_problem(B: int, C: int, H: int, W: int, seed: int = 0) -> dict:
+    gen = torch.Generator().manual_seed(seed)
+    # CityUHK-X-like poses; intrinsics of the stride-8 map of a 384x512 image.
+    cam = g.GroundCamera.from_fov(
+        torch.linspace(3.0, 12.0, B), torch.linspace(0.35, 0.9, B), (8 * H, 8 * W)
+    ).scaled(1 / 8)
+    feats = torch.randn(B, C, H, W, generator=gen)
+    Hm = g.image_from_bev(*cam.as_tuple(), bev_size=(H, W), plane_height=PLANES)  # (B, M, 3, 3)
+    M = Hm.shape[1]
+    ys, xs = torch.meshgrid(
+        torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij"
+    )
+    pts = torch.stack([xs, ys, torch.ones_like(xs)], -1)
+    hom = torch.einsum("bmij,hwj->bmhwi", Hm.double(), pts)
+    behind = hom[..., 2] <= 0
+    wz = torch.where(behind, 1.0, hom[..., 2])
+    u, v = hom[..., 0] / wz, hom[..., 1] / wz
+    gx = torch.where(behind, -10.0, 2 * u / (W - 1) - 1).clamp(-10, 10)
+    gy = torch.where(behind, -10.0, 2 * v / (H - 1) - 1).clamp(-10, 10)
+    grid = torch.stack([gx, gy], -1).float()  # (B, M, H_B, W_B, 2)
+    pix = torch.stack(
+        [torch.where(behind, -10.0, u).clamp(-10, W + 10), torch.where(behind, -10.0, v).clamp(-10, H + 10)],
+        -1,
+    ).float()
+    return dict(B=B, C=C, H=H, W=W, M=M, cam=cam, feats=feats, Hm=Hm, grid=grid, pix=pix)
+
+
+def _ours(p: dict, x: torch.Tensor, h: torch.Tensor, th: torch.Tensor) -> torch.Tensor:
+    cam = p["cam"]
+    return g.bev_warp(x, h, th, cam.fu, cam.fv, cam.uc, cam.vc, plane_heights=PLANES)
+
+
+def _gs_cat(p: dict, x: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    B, M, H, W = p["B"], p["M"], p["H"], p["W"]
+    return F.grid_sample(x, grid.reshape(B, M * H, W, 2), align_corners=True, padding_mode="zeros")
+
+
+def _gs_exp(p: dict, x: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    B, M, C, H, W = p["B"], p["M"], p["C"], p["H"], p["W"]
+    xe = x.unsqueeze(1).expand(B, M, C, H, W).reshape(B * M, C, H, W)
+    return F.grid_sample(xe, grid.reshape(B * M, H, W, 2), align_corners=True, padding_mode="zeros")
+
+
+def _kornia(p: dict, x: torch.Tensor, Minv: torch.Tensor) -> torch.Tensor:
+    from kornia.geometry.transform import warp_perspective
+
+    dsize = (p["H"], p["W"])
+    return torch.stack([warp_perspective(x, Minv[:, m], dsize, align_corners=True) for m in range(p["M"])], 1)
+
+
+def _naive(p: dict, x: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+    B, H, W = p["B"], p["H"], p["W"]
+    xp = F.pad(x, (1, 1, 1, 1))  # a zero border: out-of-image corners read 0
+    b = torch.arange(B).view(B, 1, 1)
+    outs = []
+    for m in range(p["M"]):
+        u = pix[:, m, ..., 0].clamp(-1, W) + 1
+        v = pix[:, m, ..., 1].clamp(-1, H) + 1
+        u0, v0 = u.floor().clamp(0, W), v.floor().clamp(0, H)
+        au, av = (u - u0).unsqueeze(-1), (v - v0).unsqueeze(-1)
+        u0, v0 = u0.long(), v0.long()
+        val = lambda vv, uu: xp[b, :, vv, uu]  # (B, H_B, W_B, C)
+        o = (1 - av) * ((1 - au) * val(v0, u0) + au * val(v0, u0 + 1)) + av * (
+            (1 - au) * val(v0 + 1, u0) + au * val(v0 + 1, u0 + 1)
+        )
+        outs.append(o.permute(0, 3, 1, 2))
+    return torch.stack(outs, 1)
+
+
+def methods(p: dict) -> dict[str, dict[str, Callable[[], object]]]:
+    """``name -> {"fwd": fn, "fb": fn}`` closures over fresh leaves for the problem ``p``."""
+    cam, x0 = p["cam"], p["feats"]
+    B, M, C, H, W = p["B"], p["M"], p["C"], p["H"], p["W"]
+    Minv = torch.linalg.inv(p["Hm"].double()).float()
+    out: dict[str, dict[str, Callable[[], object]]] = {}
+
+    def fb(run: Callable[..., torch.Tensor], *leaves: torch.Tensor) -> Callable[[], None]:
+        ls = [t.detach().clone().requires_grad_() for t in leaves]
+        with torch.no_grad():
+            gout = torch.randn_like(run(*ls))  # the output's own layout
+
+        def step() -> None:
+            for t in ls:
+                t.grad = None
+            run(*ls).backward(gout)
+
+        return step
+
+    def fwd(run: Callable[..., torch.Tensor], *args: torch.Tensor) -> Callable[[], torch.Tensor]:
+        def step() -> torch.Tensor:
+            with torch.no_grad():
+                return run(*args)
+
+        return step
+
+    h, th = cam.height, cam.pitch
+    out[OURS] = {"fwd": fwd(lambda *a: _ours(p, *a), x0, h, th), "fb": fb(lambda *a: _ours(p, *a), x0, h, th)}
+    out[GS_CAT] = {
+        "fwd": fwd(lambda *a: _gs_cat(p, *a), x0, p["grid"]),
+        "fb": fb(lambda *a: _gs_cat(p, *a), x0, p["grid"]),
+    }
+    out[GS_EXP] = {
+        "fwd": fwd(lambda *a: _gs_exp(p, *a), x0, p["grid"]),
+        "fb": fb(lambda *a: _gs_exp(p, *a), x0, p["grid"]),
+    }
+    out[KORNIA] = {
+        "fwd": fwd(lambda *a: _kornia(p, *a), x0, Minv),
+        "fb": fb(lambda *a: _kornia(p, *a), x0, Minv),
+    }
+    out[NAIVE] = {
+        "fwd": fwd(lambda *a: _naive(p, *a), x0, p["pix"]),
+        "fb": fb(lambda *a: _naive(p, *a), x0, p["pix"]),
+    }
+    out[FLOOR] = {"fwd": lambda: torch.empty(B, M, C, H, W).fill_(1.0)}
+    return out
+
+
+def check_agreement(p: dict) -> dict[str, float]:
+    """Max |difference| of each method's forward from ``bev_warp`` (kornia has no depth test)."""
+    ms = methods(p)
+    B, M, C, H, W = p["B"], p["M"], p["C"], p["H"], p["W"]
+    ref = ms[OURS]["fwd"]()
+    res = {}
+    for name, fns in ms.items():
+        if name in (OURS, FLOOR):
+            continue
+        o = fns["fwd"]()
+        if name == GS_CAT:
+            o = o.reshape(B, C, M, H, W).permute(0, 2, 1, 3, 4)
+        elif name == GS_EXP:
+            o = o.reshape(B, M, C, H, W)
+        res[name] = float((o - ref).abs().max())
+    return res
+
+
+# --------------------------------------------------------------------------------------------------
+# Measurement.
+# --------------------------------------------------------------------------------------------------
+
+
+def _calibrate(fn: Callable[[], object]) -> int:
+    t0 = time.perf_counter()
+    fn()
+    dt = time.perf_counter() - t0
+    return max(1, math.ceil(0.05 / max(dt, 1e-6)))
+
+
+def time_round_robin(
+    fns: dict[str, Callable[[], object]], reps: int, progress: Callable[[str], None]
+) -> dict:
+    """Median seconds per call of each function, sampled in ``reps`` interleaved rounds."""
+    numbers = {}
+    for name, fn in fns.items():
+        fn()  # warm-up (allocator, lazy imports)
+        numbers[name] = _calibrate(fn)
+    samples: dict[str, list[float]] = {k: [] for k in fns}
+    for r in range(reps):
+        for name, fn in fns.items():
+            progress(f"round {r + 1}/{reps}: {name}")
+            t = benchmark.Timer("fn()", globals={"fn": fn}).timeit(numbers[name])
+            samples[name].append(t.mean)
+    return {
+        k: {
+            "median_s": statistics.median(v),
+            "min_s": min(v),
+            "max_s": max(v),
+            "n": len(v),
+            "number": numbers[k],
+        }
+        for k, v in samples.items()
+    }
+
+
+def forward_peak_bytes(fn: Callable[[], object]) -> int:
+    """Peak extra bytes held by the CPU allocator while ``fn`` runs (profiler memory records)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        out = fn()
+        del out
+    fd, path = tempfile.mkstemp(suffix=".json")
+    os.close(fd)
+    try:
+        prof.export_chrome_trace(path)
+        with open(path) as fh:
+            events = json.load(fh)["traceEvents"]
+    finally:
+        os.remove(path)
+    mem = [e["args"] for e in events if e.get("name") == "[memory]" and e["args"].get("Device Type", 0) == 0]
+    if not mem:
+        return 0
+    start = mem[0]["Total Allocated"] - mem[0]["Bytes"]
+    return int(max(m["Total Allocated"] for m in mem) - start)
+
+
+def run(quick: bool = False, workloads: list[str] | None = None, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    results: dict = {
+        "machine": machine_info(),
+        "quick": quick,
+        "load_before": os.getloadavg(),
+        "workloads": {},
+    }
+    names = workloads or list(WORKLOADS)
+    for wl in names:
+        p = make_problem(**WORKLOADS[wl])
+        ms = methods(p)
+        reps_f, reps_b = (2, 1) if quick else (7, 3)
+        n_f, n_b = len(ms), sum("fb" in v for v in ms.values())
+        bar = tqdm(
+            total=reps_f * n_f + reps_b * n_b + n_f,
+            desc=f"bench_warp {wl}",
+            disable=not progress,
+            leave=False,
+        )
+
+        def say(msg: str, bar=bar) -> None:
+            bar.set_postfix_str(msg[:60])
+            bar.update(1)
+
+        fwd = time_round_robin({k: v["fwd"] for k, v in ms.items()}, reps_f, say)
+        fb = time_round_robin({k: v["fb"] for k, v in ms.items() if "fb" in v}, reps_b, say)
+        peaks = {}
+        for k, v in ms.items():
+            say(f"peak memory: {k}")
+            peaks[k] = forward_peak_bytes(v["fwd"])
+        bar.close()
+        out_bytes = p["B"] * p["M"] * p["C"] * p["H"] * p["W"] * 4
+        results["workloads"][wl] = {
+            "shape": {k: p[k] for k in ("B", "C", "H", "W", "M")},
+            "output_bytes": out_bytes,
+            "fwd": fwd,
+            "fwd_bwd": fb,
+            "fwd_peak_bytes": peaks,
+            "max_abs_diff_vs_ours": check_agreement(p),
+        }
+    results["load_after"] = os.getloadavg()
+    return results
+
+
+def machine_info() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "capability": torch.backends.cpu.get_cpu_capability(),
+        "python": platform.python_version(),
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# Reporting.
+# --------------------------------------------------------------------------------------------------
+
+
+def table(results: dict) -> str:
+    mi = results["machine"]
+    lines = [
+        f"Machine: {mi['cpu']}, {mi['cores']} cores, torch {mi['torch']} ({mi['capability']}), "
+        f"{mi['threads']} threads; load average {results['load_before'][0]:.1f} before, "
+        f"{results['load_after'][0]:.1f} after{' (--quick)' if results['quick'] else ''}.",
+        "",
+    ]
+    for wl, r in results["workloads"].items():
+        s = r["shape"]
+        lines += [
+            f"**{wl}**: B = {s['B']}, C = {s['C']}, {s['H']}×{s['W']} map → {s['M']} planes × "
+            f"{s['H']}×{s['W']} BEV, float32; output {r['output_bytes'] / 2**20:.0f} MiB.",
+            "",
+            "| method | forward ms | fwd ratio | fwd+bwd ms | fwd+bwd ratio | forward peak MiB "
+            "| max abs diff |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        of, ob = r["fwd"][OURS]["median_s"], r["fwd_bwd"][OURS]["median_s"]
+        for name, t in r["fwd"].items():
+            f_ms = t["median_s"] * 1e3
+            fratio = t["median_s"] / of
+            b = r["fwd_bwd"].get(name)
+            b_ms = f"{b['median_s'] * 1e3:.1f}" if b else "—"
+            bratio = f"{b['median_s'] / ob:.2f}×" if b else "—"
+            peak = r["fwd_peak_bytes"][name] / 2**20
+            diff = r["max_abs_diff_vs_ours"].get(name)
+            dtxt = "—" if diff is None else f"{diff:.1e}"
+            lines.append(f"| {name} | {f_ms:.1f} | {fratio:.2f}× | {b_ms} | {bratio} | {peak:.0f} | {dtxt} |")
+        lines.append("")
+    lines += [
+        "Ratios are each method's median time over `sdca bev_warp`'s (> 1: bev_warp is faster; for the "
+        "memory floor < 1 is expected). Forward under `torch.no_grad`; fwd+bwd computes the gradients of the "
+        "features and of the pose (bev_warp), grid (grid_sample, naive) or matrices (kornia). "
+        "Kornia's warp has no depth test, hence its difference behind the camera.",
+    ]
+    return "\n".join(lines)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def write_readme(readme: Path, text: str, command: str) -> None:
+    """Replace (or append) the bench_warp section of ``readme`` between its markers."""
+    section = "\n".join(
+        [
+            MARK_BEGIN,
+            "## BEV warp (`bench_warp.py`, issue 3)",
+            "",
+            f"Command: `{command}`",
+            "",
+            text,
+            MARK_END,
+        ]
+    )
+    old = readme.read_text() if readme.exists() else "# Benchmarks\n"
+    if MARK_BEGIN in old and MARK_END in old:
+        head, rest = old.split(MARK_BEGIN, 1)
+        _, tail = rest.split(MARK_END, 1)
+        new = head + section + tail
+    else:
+        new = old.rstrip("\n") + "\n\n" + section + "\n"
+    _atomic_write(readme, new)
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    wls = list(results["workloads"])
+    fig, axes = plt.subplots(1, len(wls), figsize=(6.5 * len(wls), 4.2), squeeze=False)
+    for ax, wl in zip(axes[0], wls, strict=True):
+        r = results["workloads"][wl]
+        names = list(r["fwd"])
+        y = range(len(names))
+        f_ms = [r["fwd"][n]["median_s"] * 1e3 for n in names]
+        b_ms = [r["fwd_bwd"][n]["median_s"] * 1e3 if n in r["fwd_bwd"] else 0.0 for n in names]
+        ax.barh([i + 0.2 for i in y], f_ms, height=0.4, label="forward")
+        ax.barh([i - 0.2 for i in y], b_ms, height=0.4, label="forward+backward")
+        ax.set_yticks(list(y), names, fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xscale("log")
+        ax.set_xlabel("median ms (log)")
+        ax.set_title(f"{wl}: " + ", ".join(f"{k}={v}" for k, v in r["shape"].items()), fontsize=9)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
+    os.close(fd)
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def default_out_dir() -> Path:
+    """``benchmarks/`` of the checkout this module lives in, else ``./benchmarks``."""
+    here = Path(__file__).resolve()
+    for parent in here.parents:
+        if (parent / "benchmarks").is_dir() and (parent / "pyproject.toml").exists():
+            return parent / "benchmarks"
+    return Path.cwd() / "benchmarks"
+
+
+def main_from_args(args: argparse.Namespace, command: str) -> int:
+    results = run(quick=args.quick, workloads=args.workloads, progress=sys.stderr.isatty())
+    text = table(results)
+    print(text)
+    write = (not args.quick or args.write) and not args.no_write
+    if write:
+        out = args.out_dir or default_out_dir()
+        write_readme(out / "README.md", text, command)
+        _atomic_write(out / "results" / "bench_warp.json", json.dumps(results, indent=1) + "\n")
+        plot(results, out / "results" / "bench_warp.png")
+        print(f"\nwrote {out / 'README.md'}, {out / 'results' / 'bench_warp.json'} and bench_warp.png")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sdca_models.commands.bench import add_warp_arguments
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_warp_arguments(ap)
+    args = ap.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    return main_from_args(args, " ".join(["python benchmarks/bench_warp.py", *argv]))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
