@@ -13,11 +13,13 @@ the feature map is read there with bilinear interpolation. Conventions (``docs/w
   :data:`HEIGHT_MIN` (gradients pass where the value was not clamped, as with :func:`torch.clamp`).
   Shapes, dtypes, sizes and non-finite values still raise.
 
-The fast path is a 4-tap gather over a channels-last view of the features,
-:func:`torch.nn.functional.embedding_bag` with per-tap bilinear weights, which reads each tap's ``C``
-contiguous values once and writes every output value once; autograd through it is exact for the
-features and, through the tap weights, for the sampling coordinates and hence the pose. Results are
-views with channels-last strides (physically ``(B, M, H_B, W_B, C)``).
+The fast path is a 4-tap gather over the features' pixel rows (channels-last: a view, NCHW: one
+blocked transposed copy), :func:`torch.nn.functional.embedding_bag` with per-tap bilinear weights, which
+reads each tap's ``C`` contiguous values and writes every output value once; autograd through it is exact
+for the features and, through the tap weights, for the sampling coordinates and hence the pose. The
+separable structure of ``_I H_B`` (image row and depth depend on the BEV row only) keeps the row
+quantities ``W_B`` times smaller than the pixel grid. Results are views with channels-last strides
+(physically ``(B, M, H_B, W_B, C)``). Design and measurements: ``docs/warp.md``.
 """
 
 from __future__ import annotations

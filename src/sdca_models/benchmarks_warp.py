@@ -16,9 +16,10 @@ and the pose or grid; the output gradient has the output's own layout):
 * ``naive gather loop``: per plane, advanced indexing of the four corners and a weighted sum;
 * ``memory floor``: allocating and filling a tensor of the output's size (forward only).
 
-Timing: every method is measured in rounds (round-robin, so a load change on a shared machine hits all
-methods alike); each sample is ``torch.utils.benchmark.Timer.timeit(n)`` with ``n`` chosen for ≥ 50 ms,
-and the table reports the median over the samples. Peak memory of the forward is read from the
+Timing: in each of several rounds every method runs in a block (a warm-up call, then a few samples of
+``torch.utils.benchmark.Timer.timeit(n)``, ``n`` chosen for ≥ 50 ms per sample), so each is measured in
+its own steady state while a load change on a shared machine is spread over all of them; the table
+reports the median over the samples (min and max are in the JSON). Peak memory of the forward is read from the
 PyTorch profiler's CPU allocator records (``profile_memory=True``: the maximum over the region of the
 bytes the c10 allocator holds, minus what it held before), which counts every tensor and kernel workspace
 allocated through PyTorch.
@@ -60,6 +61,8 @@ GS_CAT = "grid_sample, grids concatenated"
 GS_EXP = "grid_sample, input expanded"
 KORNIA = "kornia warp_perspective per plane"
 NAIVE = "naive per-plane gather loop"
+#: ``--quick`` compares with the best generic path and the floor only (the other baselines take seconds).
+QUICK_METHODS = (OURS, GS_CAT, FLOOR)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -184,9 +187,9 @@ def methods(p: dict) -> dict[str, dict[str, Callable[[], object]]]:
     return out
 
 
-def check_agreement(p: dict) -> dict[str, float]:
+def check_agreement(p: dict, names: list[str] | None = None) -> dict[str, float]:
     """Max |difference| of each method's forward from ``bev_warp`` (kornia has no depth test)."""
-    ms = methods(p)
+    ms = {k: v for k, v in methods(p).items() if names is None or k in names or k == OURS}
     B, M, C, H, W = p["B"], p["M"], p["C"], p["H"], p["W"]
     ref = ms[OURS]["fwd"]()
     res = {}
@@ -207,27 +210,27 @@ def check_agreement(p: dict) -> dict[str, float]:
 # --------------------------------------------------------------------------------------------------
 
 
-def _calibrate(fn: Callable[[], object]) -> int:
-    t0 = time.perf_counter()
-    fn()
-    dt = time.perf_counter() - t0
-    return max(1, math.ceil(0.05 / max(dt, 1e-6)))
-
-
-def time_round_robin(
-    fns: dict[str, Callable[[], object]], reps: int, progress: Callable[[str], None]
+def time_blocks(
+    fns: dict[str, Callable[[], object]], rounds: int, per_block: int, progress: Callable[[str], None]
 ) -> dict:
-    """Median seconds per call of each function, sampled in ``reps`` interleaved rounds."""
-    numbers = {}
-    for name, fn in fns.items():
-        fn()  # warm-up (allocator, lazy imports)
-        numbers[name] = _calibrate(fn)
+    """Median seconds per call of each function.
+
+    Each round runs every function in a block: one warm-up call (it also sizes ``number``, the calls
+    per sample, for samples of at least 50 ms), then ``per_block`` samples of
+    ``Timer.timeit(number)``. A block measures the function in its own steady state (as a training loop
+    calls it: the allocator and caches as it leaves them); several rounds spread a load change on a
+    shared machine over all functions.
+    """
     samples: dict[str, list[float]] = {k: [] for k in fns}
-    for r in range(reps):
+    numbers: dict[str, int] = {}
+    for r in range(rounds):
         for name, fn in fns.items():
-            progress(f"round {r + 1}/{reps}: {name}")
-            t = benchmark.Timer("fn()", globals={"fn": fn}).timeit(numbers[name])
-            samples[name].append(t.mean)
+            progress(f"round {r + 1}/{rounds}: {name}")
+            t0 = time.perf_counter()
+            fn()
+            numbers[name] = max(1, math.ceil(0.05 / max(time.perf_counter() - t0, 1e-6)))
+            timer = benchmark.Timer("fn()", globals={"fn": fn})
+            samples[name] += [timer.timeit(numbers[name]).mean for _ in range(per_block)]
     return {
         k: {
             "median_s": statistics.median(v),
@@ -275,10 +278,13 @@ def run(quick: bool = False, workloads: list[str] | None = None, progress: bool 
     for wl in names:
         p = make_problem(**WORKLOADS[wl])
         ms = methods(p)
-        reps_f, reps_b = (2, 1) if quick else (7, 3)
+        if quick:
+            ms = {k: v for k, v in ms.items() if k in QUICK_METHODS}
+        # (rounds, samples per block): forward, forward+backward.
+        (rf, bf), (rb, bb) = ((1, 3), (1, 2)) if quick else ((2, 4), (2, 2))
         n_f, n_b = len(ms), sum("fb" in v for v in ms.values())
         bar = tqdm(
-            total=reps_f * n_f + reps_b * n_b + n_f,
+            total=rf * n_f + rb * n_b + n_f,
             desc=f"bench_warp {wl}",
             disable=not progress,
             leave=False,
@@ -288,8 +294,8 @@ def run(quick: bool = False, workloads: list[str] | None = None, progress: bool 
             bar.set_postfix_str(msg[:60])
             bar.update(1)
 
-        fwd = time_round_robin({k: v["fwd"] for k, v in ms.items()}, reps_f, say)
-        fb = time_round_robin({k: v["fb"] for k, v in ms.items() if "fb" in v}, reps_b, say)
+        fwd = time_blocks({k: v["fwd"] for k, v in ms.items()}, rf, bf, say)
+        fb = time_blocks({k: v["fb"] for k, v in ms.items() if "fb" in v}, rb, bb, say)
         peaks = {}
         for k, v in ms.items():
             say(f"peak memory: {k}")
@@ -302,7 +308,7 @@ def run(quick: bool = False, workloads: list[str] | None = None, progress: bool 
             "fwd": fwd,
             "fwd_bwd": fb,
             "fwd_peak_bytes": peaks,
-            "max_abs_diff_vs_ours": check_agreement(p),
+            "max_abs_diff_vs_ours": check_agreement(p, list(ms)),
         }
     results["load_after"] = os.getloadavg()
     return results
