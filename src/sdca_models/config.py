@@ -279,6 +279,8 @@ class RuntimeConfig:
         amp: mixed precision on CUDA: ``"off"``, ``"bf16"`` or ``"fp16"`` (with a gradient scaler). On
             the CPU training always runs in float32 and a requested ``amp`` is ignored with a warning.
         channels_last: put the model and the images in ``torch.channels_last`` memory format.
+        dtype: ``"float32"`` (training) or ``"float64"`` (numerical checks, e.g. DDP versus one process;
+            not with ``amp``).
         num_threads: ``torch.set_num_threads`` (0 = leave torch's default).
         sync_bn: under DDP, synchronise BatchNorm statistics over the ranks (a CPU-capable
             implementation on gloo, ``torch.nn.SyncBatchNorm`` on CUDA) so that training equals a
@@ -290,6 +292,7 @@ class RuntimeConfig:
     device: str = "auto"
     amp: str = "off"
     channels_last: bool = False
+    dtype: str = "float32"
     num_threads: int = 0
     sync_bn: bool = True
     max_minutes: float = 0.0
@@ -495,6 +498,10 @@ def _check(cfg: TrainConfig) -> None:
     r = cfg.runtime
     if r.amp not in ("off", "bf16", "fp16"):
         bad("runtime.amp", f"expected 'off', 'bf16' or 'fp16', got {r.amp!r}")
+    if r.dtype not in ("float32", "float64"):
+        bad("runtime.dtype", f"expected 'float32' or 'float64', got {r.dtype!r}")
+    if r.dtype == "float64" and r.amp != "off":
+        bad("runtime.dtype", "float64 training cannot use mixed precision (runtime.amp)")
     if not (r.device in ("auto", "cpu", "cuda") or r.device.startswith("cuda:")):
         bad("runtime.device", f"expected 'auto', 'cpu', 'cuda' or 'cuda:N', got {r.device!r}")
     if r.num_threads < 0 or r.max_minutes < 0 or r.max_steps < 0:

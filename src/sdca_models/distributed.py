@@ -14,8 +14,8 @@ r"""Data-parallel training under ``torchrun``: process group, sampler, synchroni
 ``B / N`` images, so ``N`` ranks do not compute what one process computes on the global batch of ``B``
 (and running statistics drift apart between ranks). ``torch.nn.SyncBatchNorm`` fixes that but runs only
 on CUDA. :class:`SyncBatchNorm2d` does the same on any backend: each rank all-reduces the per-channel
-``(count, Σx, Σx²)`` with :func:`torch.distributed.nn.functional.all_reduce`, whose backward all-reduces
-the gradients, so the forward pass and the gradients are those of BatchNorm over the global batch. On CUDA
+``(count, Σx, Σx²)`` with an all-reduce whose backward all-reduces the gradients (an autograd
+function of our own: ``torch.distributed.nn.functional.all_reduce`` is deprecated), so the forward pass and the gradients are those of BatchNorm over the global batch. On CUDA
 :func:`convert_sync_batchnorm` uses ``torch.nn.SyncBatchNorm`` instead (its kernels are faster there).
 Both keep the state-dict keys of ``nn.BatchNorm2d``, so checkpoints load into an unwrapped model.
 
@@ -201,14 +201,32 @@ class EpochSampler(DistributedSampler):
 # --------------------------------------------------------------------------------------------------
 
 
+class _AllReduceSum(torch.autograd.Function):
+    """``all_reduce(SUM)`` with autograd: the gradient of every rank's input is the sum of the
+    gradients of the (shared) output over the ranks."""
+
+    @staticmethod
+    def forward(ctx, tensor: Tensor, group) -> Tensor:
+        ctx.group = group
+        out = tensor.clone(memory_format=torch.contiguous_format)
+        dist.all_reduce(out, op=dist.ReduceOp.SUM, group=group)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        grad = grad.clone(memory_format=torch.contiguous_format)
+        dist.all_reduce(grad, op=dist.ReduceOp.SUM, group=ctx.group)
+        return grad, None
+
+
 class SyncBatchNorm2d(nn.BatchNorm2d):
     """BatchNorm over the union of the ranks' batches, on any backend (see the module docstring).
 
     Training mode: per channel, ``n = Σ_ranks B·H·W``, ``mean = Σx / n``, ``var = Σx² / n − mean²``
     (biased, used to normalise) — the statistics one process would compute on the concatenated batch —
     and the running variance is updated with the unbiased ``var · n / (n − 1)``, as ``nn.BatchNorm2d``
-    does. The sums are all-reduced by :func:`torch.distributed.nn.functional.all_reduce` (autograd:
-    the backward all-reduces the gradients of the sums), so gradients are those of the global batch.
+    does. The sums are all-reduced by :class:`_AllReduceSum` (autograd: the backward all-reduces the
+    gradients of the sums), so gradients are those of the global batch.
     Eval mode, or no initialised process group: plain :func:`torch.nn.functional.batch_norm`.
     The state-dict keys are those of ``nn.BatchNorm2d``.
     """
@@ -223,15 +241,13 @@ class SyncBatchNorm2d(nn.BatchNorm2d):
         use_batch = self.training or not self.track_running_stats
         if not use_batch or not (dist.is_available() and dist.is_initialized()):
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce
-
         if self.training and self.track_running_stats:
             self.num_batches_tracked.add_(1)
         # Sums in float64: Σx² − n·mean² cancels badly in float32 for channels with a large mean.
         xd = x.to(torch.float64)
         count = torch.full((1,), x.numel() / x.shape[1], dtype=torch.float64, device=x.device)
         local = torch.cat([count, xd.sum(dim=(0, 2, 3)), (xd * xd).sum(dim=(0, 2, 3))])
-        total = all_reduce(local, group=self.process_group)
+        total = _AllReduceSum.apply(local, self.process_group)
         C = x.shape[1]
         n = total[0]
         mean = total[1 : 1 + C] / n
@@ -244,12 +260,14 @@ class SyncBatchNorm2d(nn.BatchNorm2d):
                 unbiased = var * (n / (n - 1).clamp_min(1.0))
                 self.running_mean.mul_(1 - m).add_(mean.to(self.running_mean.dtype), alpha=m)
                 self.running_var.mul_(1 - m).add_(unbiased.to(self.running_var.dtype), alpha=m)
+        # y = (x − mean)·(w / σ) + b with the subtraction in the input dtype: x − mean is nearly exact
+        # there, while x·(w/σ) + (b − mean·w/σ) cancels badly for channels with |mean| ≫ σ.
         scale = torch.rsqrt(var + self.eps)
-        shift = -mean * scale
         if self.affine:
             scale = scale * self.weight.to(torch.float64)
-            shift = shift * self.weight.to(torch.float64) + self.bias.to(torch.float64)
-        y = x * scale.to(x.dtype).view(1, C, 1, 1) + shift.to(x.dtype).view(1, C, 1, 1)
+        y = (x - mean.to(x.dtype).view(1, C, 1, 1)) * scale.to(x.dtype).view(1, C, 1, 1)
+        if self.affine:
+            y = y + self.bias.view(1, C, 1, 1)
         return y
 
 

@@ -315,9 +315,12 @@ class RunLog:
 # --------------------------------------------------------------------------------------------------
 
 
-def _batch_to(batch: Mapping[str, Tensor], device: torch.device) -> dict[str, Tensor]:
+def _batch_to(batch: Mapping[str, Tensor], device: torch.device, dtype: torch.dtype) -> dict[str, Tensor]:
     nb = device.type == "cuda"
-    return {k: v.to(device, non_blocking=nb) for k, v in batch.items()}
+    return {
+        k: v.to(device, dtype=dtype if v.is_floating_point() else None, non_blocking=nb)
+        for k, v in batch.items()
+    }
 
 
 class Trainer:
@@ -351,6 +354,7 @@ class Trainer:
         if rt.num_threads:
             torch.set_num_threads(rt.num_threads)
         self.amp = rt.amp if self.device.type == "cuda" else "off"
+        self.dtype = torch.float64 if rt.dtype == "float64" else torch.float32
         if rt.amp != "off" and self.device.type != "cuda" and self.env.is_main:
             warnings.warn(
                 f"runtime.amp={rt.amp!r} ignored on {self.device}: CPU training stays float32", stacklevel=2
@@ -386,7 +390,7 @@ class Trainer:
         model = build_model(cfg)
         if cfg.runtime.channels_last:
             model = model.to(memory_format=torch.channels_last)
-        model.to(self.device)
+        model.to(device=self.device, dtype=self.dtype)
         if env.distributed and cfg.runtime.sync_bn:
             model = D.convert_sync_batchnorm(model, env)
         self.model: BEVNet = model
@@ -519,7 +523,7 @@ class Trainer:
         image = batch["image"]
         if self.cfg.runtime.channels_last:
             image = image.contiguous(memory_format=torch.channels_last)
-        cam = camera_from_batch(batch).to(device=self.device)
+        cam = camera_from_batch(batch).to(device=self.device, dtype=self.dtype)
         ctx = (
             torch.autocast("cuda", dtype=torch.bfloat16 if self.amp == "bf16" else torch.float16)
             if self.amp != "off"
@@ -527,7 +531,7 @@ class Trainer:
         )
         with ctx:
             out = net(image, cam, teacher_forcing=teacher)
-        return {k: v.float() for k, v in out.items()}
+        return {k: v.to(self.dtype) for k, v in out.items()}
 
     def _step(self, net: nn.Module, batch: Mapping[str, Tensor], plan: EpochPlan) -> dict[str, float]:
         out = self._forward(net, batch, plan.stage.teacher_forcing)
@@ -573,13 +577,13 @@ class Trainer:
         bs = cfg.data.val_batch_size
         for start in range(0, len(mine), bs):
             items = [self.val_ds[i] for i in mine[start : start + bs]]
-            batch = _batch_to(collate_sdca(items), self.device)
+            batch = _batch_to(collate_sdca(items), self.device, self.dtype)
             out = self._forward(self.model, batch, cfg.eval.teacher_forcing)
             terms = bevnet_loss(out, batch, plan.weights)
             b = len(items)
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * b
-            cam = camera_from_batch(batch)
+            cam = camera_from_batch(batch).to(dtype=self.dtype)
             pose_err["height_abs"] += float((out["height"] - cam.height).abs().sum())
             pose_err["pitch_abs_deg"] += float((out["pitch"] - cam.pitch).abs().sum()) * 180 / math.pi
             acc.update(score_batch(density(out["bev_map"], plan.weights.magnification), batch, cfg.eval))
@@ -661,7 +665,7 @@ class Trainer:
             t_epoch = time.perf_counter()
             for batch in loader:
                 t0 = time.perf_counter()
-                batch = _batch_to(batch, self.device)
+                batch = _batch_to(batch, self.device, self.dtype)
                 values = self._step(net, batch, plan)
                 values = D.all_reduce_mean(values, env)
                 st["train_time_s"] += time.perf_counter() - t0
