@@ -15,12 +15,19 @@ r"""Data-parallel training under ``torchrun``: process group, sampler, synchroni
 (and running statistics drift apart between ranks). ``torch.nn.SyncBatchNorm`` fixes that but runs only
 on CUDA. :class:`SyncBatchNorm2d` does the same on any backend: each rank all-reduces the per-channel
 ``(count, Σx, Σx²)`` with an all-reduce whose backward all-reduces the gradients (an autograd
-function of our own: ``torch.distributed.nn.functional.all_reduce`` is deprecated), so the forward pass and the gradients are those of BatchNorm over the global batch. On CUDA
+function of our own: ``torch.distributed.nn.functional.all_reduce`` is deprecated), so the forward
+pass and the gradients are those of BatchNorm over the global batch. On CUDA
 :func:`convert_sync_batchnorm` uses ``torch.nn.SyncBatchNorm`` instead (its kernels are faster there).
 Both keep the state-dict keys of ``nn.BatchNorm2d``, so checkpoints load into an unwrapped model.
 
 Equality with a single-process run then holds up to floating-point summation order (the all-reduces
-sum in another order than one process does); ``tests/models/test_distributed.py`` checks it.
+sum in another order than one process does); ``tests/models/test_distributed.py`` checks it in float64
+(``runtime.dtype``), to 1e-8 after every stage of the recipe. In float32 the agreement is to rounding
+only, and AdamW amplifies the rounding noise of gradients that are exactly zero in exact arithmetic (the
+VGG conv biases right before BatchNorm, the shared attention net's last bias) into ±lr steps of
+arbitrary sign, so float32 parameters of the two runs drift apart by O(lr) in those tensors (harmless:
+BatchNorm or the softmax removes them) and, through eval-mode BatchNorm of frozen branches, slightly
+elsewhere.
 """
 
 from __future__ import annotations

@@ -195,7 +195,8 @@ WORKER = textwrap.dedent(
     env = init_distributed("cpu")
     trainer = Trainer(cfg, env=env)
     summary = trainer.fit()
-    torch.save({k: v.clone() for k, v in trainer.model.state_dict().items()}, f"{cfg.out_dir}/rank{env.rank}.pt")
+    state = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    torch.save(state, f"{cfg.out_dir}/rank{env.rank}.pt")
     destroy()
     """
 )
