@@ -8,9 +8,12 @@ like:
 * **infer**: ``model.eval()`` under ``torch.inference_mode()`` — ms/image;
 * optionally (``--channels-last``) the same with the model and images in ``torch.channels_last``.
 
-Each measurement is ``torch.utils.benchmark.Timer.timeit(iters)`` after one warm-up call (a training
-step of the paper model at B = 8 takes about a minute on two cores, so ``blocked_autorange`` would run
-for many minutes). ``--quick`` runs one iteration and caps the batch of the paper model at 2.
+Each measurement is the median of ``torch.utils.benchmark.Timer.timeit(iters)`` (which runs two warm-up
+calls first; a training step of the paper model at B = 8 takes minutes on two cores, so
+``blocked_autorange`` would run far too long). The CPU time per image is measured too: with
+``--threads 1`` it hardly depends on other processes' load and gives an optimistic idle-machine
+projection (CPU time / ``--project-cores``). ``--quick`` runs one iteration and caps the batch of the
+paper model at 2.
 
 Usage::
 
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import time
@@ -56,7 +60,7 @@ def make_batch(B: int, size: tuple[int, int], seed: int = 0) -> tuple[dict, sdca
     return batch, cam
 
 
-def measure(preset: str, B: int, size, iters: int, channels_last: bool) -> dict:
+def measure(preset: str, B: int, size, iters: int, channels_last: bool, cores: int = 2) -> dict:
     torch.manual_seed(0)
     net = build_bevnet(preset)
     batch, cam = make_batch(B, size)
@@ -78,20 +82,49 @@ def measure(preset: str, B: int, size, iters: int, channels_last: bool) -> dict:
             net(image, cam)
 
     res = {"preset": preset, "batch": B, "size": list(size), "channels_last": channels_last}
-    net.train()
-    t0 = time.perf_counter()
-    train_step()  # warm-up (allocations, oneDNN primitive creation)
-    res["train_warmup_s"] = time.perf_counter() - t0
-    m = benchmark.Timer("f()", globals={"f": train_step}, num_threads=torch.get_num_threads()).timeit(iters)
-    res["train_step_s"] = m.median
-    res["train_images_per_s"] = B / m.median
-    net.eval()
-    infer()
-    m = benchmark.Timer("f()", globals={"f": infer}, num_threads=torch.get_num_threads()).timeit(iters)
-    res["infer_ms_per_image"] = 1e3 * m.median / B
+    threads = torch.get_num_threads()
+    for what, fn, mode in (("train", train_step, True), ("infer", infer, False)):
+        net.train(mode)
+        # Timer.timeit runs two warm-up calls first (allocations, oneDNN primitive creation); the CPU
+        # time is therefore accumulated inside the timed function, per call.
+        cpu = {"s": 0.0, "n": 0}
+
+        def timed(fn=fn, cpu=cpu):
+            c0 = time.process_time()
+            fn()
+            cpu["s"] += time.process_time() - c0
+            cpu["n"] += 1
+
+        m = benchmark.Timer("f()", globals={"f": timed}, num_threads=threads).timeit(iters)
+        cpu_per_image = cpu["s"] / (cpu["n"] * B)
+        # With one thread the CPU time per image hardly depends on the load of other processes; divided
+        # by the core count it gives an optimistic (perfect-scaling) idle-machine wall time. With more
+        # threads the CPU time includes OpenMP spin-waiting, so no projection is made.
+        proj = cpu_per_image / cores if threads == 1 else None
+        if what == "train":
+            res["train_step_s"] = m.median
+            res["train_images_per_s"] = B / m.median
+            res["train_cpu_s_per_image"] = cpu_per_image
+            res["train_images_per_s_idle_projection"] = None if proj is None else 1.0 / proj
+        else:
+            res["infer_ms_per_image"] = 1e3 * m.median / B
+            res["infer_cpu_ms_per_image"] = 1e3 * cpu_per_image
+            res["infer_ms_per_image_idle_projection"] = None if proj is None else 1e3 * proj
+    res["load_average"] = os.getloadavg()[0]
+    res["threads"], res["cores"] = threads, cores
     res["params"] = sum(p.numel() for p in net.parameters())
     res["max_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     return res
+
+
+def _proj(r: dict, what: str, bare: bool = False) -> str:
+    v = r[
+        f"{what}_images_per_s_idle_projection" if what == "train" else f"{what}_ms_per_image_idle_projection"
+    ]
+    if v is None:
+        return "n/a" if bare else ""
+    text = f"{v:.2f}" if what == "train" else f"{v:.0f}"
+    return text if bare else f", idle-{r['cores']}-core projection {text}"
 
 
 def main() -> None:
@@ -102,7 +135,13 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=3, help="timed iterations per measurement (median)")
     ap.add_argument("--quick", action="store_true", help="1 iteration; batch of the paper preset at most 2")
     ap.add_argument("--channels-last", action="store_true", help="also measure channels_last")
-    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument(
+        "--project-cores",
+        type=int,
+        default=2,
+        help="with --threads 1: project idle wall time to this many cores",
+    )
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     args = ap.parse_args()
     if args.threads:
@@ -116,25 +155,30 @@ def main() -> None:
     for preset in args.presets:
         B = min(args.batch, 2) if (args.quick and preset == "bevnet") else args.batch
         for cl in (False, True) if args.channels_last else (False,):
-            r = measure(preset, B, tuple(args.size), iters, cl)
+            r = measure(preset, B, tuple(args.size), iters, cl, args.project_cores)
             results.append(r)
             print(
                 f"{preset:>13} B={B} {'channels_last' if cl else 'contiguous   '} "
-                f"train {r['train_images_per_s']:7.3f} img/s ({r['train_step_s']:.2f} s/step)  "
-                f"infer {r['infer_ms_per_image']:8.1f} ms/img  params {r['params']:,}  "
-                f"peak RSS {r['max_rss_gib']:.1f} GiB",
+                f"train {r['train_images_per_s']:7.3f} img/s ({r['train_step_s']:.2f} s/step, "
+                f"{r['train_cpu_s_per_image']:.2f} CPU s/img{_proj(r, 'train')})  "
+                f"infer {r['infer_ms_per_image']:8.1f} ms/img{_proj(r, 'infer')}  params {r['params']:,}  "
+                f"peak RSS {r['max_rss_gib']:.1f} GiB  load {r['load_average']:.1f}",
                 flush=True,
             )
     base = next((r for r in results if r["preset"] == "bevnet-small" and not r["channels_last"]), None)
     if base is not None:
-        print("\n| preset | B | layout | train img/s | infer ms/img | train time vs bevnet-small |")
-        print("|---|---|---|---|---|---|")
+        print(
+            "\n| preset | B | layout | train img/s | infer ms/img | train CPU s/img | idle projection: "
+            "train img/s, infer ms/img | train time/img vs bevnet-small contiguous |"
+        )
+        print("|---|---|---|---|---|---|---|---|")
         for r in results:
             ratio = base["train_images_per_s"] / r["train_images_per_s"]
             layout = "channels_last" if r["channels_last"] else "contiguous"
             print(
                 f"| {r['preset']} | {r['batch']} | {layout} | {r['train_images_per_s']:.3f} | "
-                f"{r['infer_ms_per_image']:.1f} | {ratio:.2f}x |"
+                f"{r['infer_ms_per_image']:.1f} | {r['train_cpu_s_per_image']:.2f} | "
+                f"{_proj(r, 'train', True)}, {_proj(r, 'infer', True)} | {ratio:.2f}x |"
             )
     if args.json:
         with open(args.json, "w") as f:
