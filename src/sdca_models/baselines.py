@@ -21,6 +21,8 @@ on the ground-truth BEV grid and is directly comparable with it.
   spread of head heights around 1.75 m. Not in the paper; an upper bound.
 * ``feet-oracle`` — the ground-truth *feet* map warped on the ground plane with the ground-truth pose:
   the upper bound of an IV feet method (its error: the stretching of the blobs and the density change).
+* ``gt-bev`` — the ground-truth BEV map itself: the ceiling of any BEV-map method under the protocol
+  (its Chamfer distance is not 0 when people closer than the peak window merge into one peak).
 * ``ivnet-head`` / ``ivnet-feet`` — the paper's *IV-Net (head/feet)*: a trained BEV-Net's own IV head
   (feet) map, warped at 1.75 m (ground) with its *predicted* pose.
 
@@ -56,6 +58,7 @@ BASELINES: dict[str, str] = {
     "cc-oracle-jacobian": "cc-oracle times the BEV/image pixel-area ratio (mass-preserving warp)",
     "cc-oracle-points": "GT head points mapped to the BEV at 1.75 m with the GT pose, rendered as Gaussians",
     "feet-oracle": "GT feet map warped to the BEV on the ground with the GT pose",
+    "gt-bev": "the GT BEV map itself (the protocol's ceiling for BEV maps)",
     "ivnet-head": "the model's IV head map warped at 1.75 m with its predicted pose (paper's IV-Net (Head))",
     "ivnet-feet": "the model's IV feet map warped on the ground with its predicted pose (IV-Net (Feet))",
 }
@@ -193,6 +196,8 @@ def baseline_bev(
         )
     if name == "feet-oracle":
         return warp_density(batch["feet_map"], cam, 0.0, bev_size)
+    if name == "gt-bev":
+        return batch["bev_map"].clone()
     if model is None:
         raise ValueError(f"baseline {name!r} needs a trained model (a checkpoint)")
     which = "head" if name == "ivnet-head" else "feet"

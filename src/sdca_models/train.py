@@ -541,7 +541,7 @@ class Trainer:
         terms = bevnet_loss(out, batch, plan.weights)
         loss = terms["loss"]
         if not bool(torch.isfinite(loss)):
-            bad = {k: float(v) for k, v in terms.items()}
+            bad = {k: float(v.detach()) for k, v in terms.items()}
             raise FloatingPointError(
                 f"non-finite loss at step {self.state['step'] + 1} (stage {plan.stage.name!r}, epoch "
                 f"{plan.epoch + 1}): {bad}; the last checkpoint is {self.out / 'last.pt'}"

@@ -98,7 +98,8 @@ def plot_training_log(records: Iterable[Mapping[str, Any]], out_png: str | os.Pa
     ax.set_xlabel("step")
     ax.set_ylabel("total loss (stage weights)")
     ax.set_yscale("log")
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
     ax.set_title("total loss")
 
     ax = axes[0, 1]
@@ -114,7 +115,8 @@ def plot_training_log(records: Iterable[Mapping[str, Any]], out_png: str | os.Pa
     ax.set_yscale("log")
     ax.set_xlabel("epoch")
     ax.set_title("loss terms (unweighted L_i)")
-    ax.legend(fontsize=7, ncol=2)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, ncol=2)
 
     ax = axes[1, 0]
     ch = [r.get("val/chamfer", math.nan) for r in epochs]
@@ -295,7 +297,9 @@ def save_sdca_picture(
     both[..., 0] = m_pr[0, 0].numpy()
     ax.imshow(both)
     ax.set_title("risk masks: GT green, predicted red, both yellow", fontsize=9)
-    for a in axes.flat:
+    for a in axes.flat:  # people outside a map must not widen its axes
+        a.set_xlim(-0.5, (W if a is axes[0, 0] else gt.shape[-1]) - 0.5)
+        a.set_ylim((H if a is axes[0, 0] else gt.shape[-2]) - 0.5, -0.5)
         a.set_xticks([])
         a.set_yticks([])
     fig.suptitle(

@@ -1,0 +1,221 @@
+"""Baselines: the CC oracle's BEV-Transform against an independent pinhole projection + scipy bilinear
+sampling, the mass-preserving area ratio against finite differences, the point oracle against similar
+triangles, and the IV-Net adapters."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.ndimage import map_coordinates
+from torch import nn
+
+import sdca_geom as g
+from sdca_models.baselines import (
+    BASELINES,
+    baseline_bev,
+    homography_area_ratio,
+    points_to_bev_density,
+    warp_density,
+)
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory) -> dict:
+    from sdca_models.data import CityUHKBEV, collate_sdca
+    from sdca_models.data.synthetic import SynthConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("tinydata")
+    cfg = SynthConfig(
+        image_size=(64, 96), num_scenes=2, images_per_scene=3, people_range=(2, 10), seed=8, compression=None
+    )
+    generate_dataset(root, cfg, workers=1, progress=False)
+    ds = CityUHKBEV(Path(root))
+    return collate_sdca([ds[i] for i in range(len(ds))])
+
+
+# --------------------------------------------------------------------------------------------------
+# An independent camera: full pinhole projection, and the BEV grid of docs/geometry.md.
+# --------------------------------------------------------------------------------------------------
+
+
+def pinhole(X: np.ndarray, h: float, th: float, fu: float, fv: float, uc: float, vc: float):
+    """World points (..., 3) → (u, v, depth); camera at (0, 0, h), optical axis pitched down by th."""
+    axis = np.array([math.cos(th), 0.0, -math.sin(th)])
+    right = np.array([0.0, -1.0, 0.0])
+    down = np.array([-math.sin(th), 0.0, -math.cos(th)])
+    P = X - np.array([0.0, 0.0, h])
+    z = P @ axis
+    return uc + fu * (P @ right) / z, vc + fv * (P @ down) / z, z
+
+
+def bev_world(h: float, th: float, fv: float, vc: float, bev_size: tuple[int, int]):
+    """World (x, y) of every BEV pixel centre: x = x_c + s (H_B/2 − v^B), y = s (W_B/2 − u^B)."""
+    H_B, W_B = bev_size
+    s = (2 * vc / H_B) * h / (math.sin(th) * (vc * math.cos(th) + fv * math.sin(th)))
+    vB, uB = np.meshgrid(np.arange(H_B, dtype=float), np.arange(W_B, dtype=float), indexing="ij")
+    return h / math.tan(th) + s * (H_B / 2 - vB), s * (W_B / 2 - uB), s
+
+
+def cam_numbers(batch: dict, b: int):
+    H, W = batch["image"].shape[-2:]
+    return (
+        float(batch["camera_height"][b]),
+        float(batch["camera_angle"][b]),
+        float(batch["camera_fu"][b]),
+        float(batch["camera_fv"][b]),
+        W / 2.0,
+        H / 2.0,
+    )
+
+
+def reference_warp(img: np.ndarray, cam, plane: float, bev_size) -> np.ndarray:
+    h, th, fu, fv, uc, vc = cam
+    x, y, _ = bev_world(h, th, fv, vc, bev_size)
+    u, v, z = pinhole(np.stack([x, y, np.full_like(x, plane)], -1), h, th, fu, fv, uc, vc)
+    # "grid-constant": zero padding with interpolation across the border, as grid_sample(zeros).
+    out = map_coordinates(
+        img, [np.where(z > 0, v, -10), np.where(z > 0, u, -10)], order=1, mode="grid-constant", cval=0.0
+    )
+    return np.where(z > 0, out, 0.0)
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+class TestCCOracle:
+    def test_matches_pinhole_and_bilinear_sampling(self, batch):
+        out = baseline_bev("cc-oracle", batch)
+        assert out.shape == batch["bev_map"].shape and out.dtype == torch.float32
+        for b in range(out.shape[0]):
+            ref = reference_warp(
+                batch["head_map"][b, 0].double().numpy(), cam_numbers(batch, b), 1.75, tuple(out.shape[-2:])
+            )
+            scale = float(batch["head_map"][b].max())
+            np.testing.assert_allclose(out[b, 0].numpy(), ref, atol=2e-4 * scale, rtol=0)
+            assert float(out[b].max()) > 0.1 * scale  # the people land on the map
+
+    def test_feet_oracle_uses_the_ground_plane(self, batch):
+        out = baseline_bev("feet-oracle", batch)
+        ref = reference_warp(
+            batch["feet_map"][0, 0].double().numpy(), cam_numbers(batch, 0), 0.0, tuple(out.shape[-2:])
+        )
+        np.testing.assert_allclose(out[0, 0].numpy(), ref, atol=2e-4 * float(batch["feet_map"][0].max()))
+
+    def test_gt_bev(self, batch):
+        assert torch.equal(baseline_bev("gt-bev", batch), batch["bev_map"])
+
+
+class TestAreaRatio:
+    def test_against_finite_differences(self, batch):
+        cam = cam_numbers(batch, 1)
+        h, th, fu, fv, uc, vc = cam
+        size = (16, 24)
+        gcam = g.GroundCamera.create(h, th, fu, fv, uc, vc).to(torch.float64)
+        ratio = homography_area_ratio(gcam.image_from_bev(size, plane_height=1.75), size)[0, 0].numpy()
+        x, y, s = bev_world(h, th, fv, vc, size)
+        # d(x, y)/d(u^B, v^B) = diag(-s, -s) (axes swapped): central differences in the world instead.
+        eps = 1e-4
+
+        def uv(dx, dy):
+            X = np.stack([x + dx, y + dy, np.full_like(x, 1.75)], -1)
+            u, v, _ = pinhole(X, h, th, fu, fv, uc, vc)
+            return u, v
+
+        u_vb = [(a - b) / (2 * eps) * -s for a, b in zip(uv(eps, 0), uv(-eps, 0), strict=True)]  # ∂/∂v^B
+        u_ub = [(a - b) / (2 * eps) * -s for a, b in zip(uv(0, eps), uv(0, -eps), strict=True)]  # ∂/∂u^B
+        det = np.abs(u_ub[0] * u_vb[1] - u_vb[0] * u_ub[1])
+        np.testing.assert_allclose(ratio, det, rtol=1e-5)
+
+    def test_mass_preserving_warp_keeps_a_person(self):
+        cam = g.GroundCamera.from_fov(8.0, 0.6, (96, 128))
+        # A head 1.75 m above a ground point well inside both views.
+        world = torch.tensor([[[cam.bev_center()[0, 0].item() + 1.0, 0.5]]], dtype=torch.float64)
+        uv, _ = cam.to(torch.float64).world_to_image(world, plane_height=1.75)
+        head = g.render_heatmap(uv, (96, 128), sigma=4.0).float()
+        plain = warp_density(head, cam.to(torch.float32), 1.75)
+        kept = warp_density(head, cam.to(torch.float32), 1.75, preserve_mass=True)
+        assert float(kept.sum()) == pytest.approx(1.0, abs=0.03)
+        assert abs(float(plain.sum()) - 1.0) > 0.1  # the plain BEV-Transform changes the mass
+
+
+class TestPointOracle:
+    @pytest.mark.parametrize("head_height", [1.75, 1.55])
+    def test_peak_where_similar_triangles_put_it(self, head_height):
+        h, th, size = 9.0, 0.55, (96, 128)
+        cam = g.GroundCamera.from_fov(h, th, size)
+        fu, fv = float(cam.fu[0]), float(cam.fv[0])
+        x0, y0 = h / math.tan(th) + 2.0, -1.3
+        u, v, _ = pinhole(np.array([x0, y0, head_height]), h, th, fu, fv, 64.0, 48.0)
+        pts = torch.tensor([[[u, v]]], dtype=torch.float32)
+        out = points_to_bev_density(pts, torch.tensor([1]), cam, 1.75, size, sigma=2.0)
+        # The ray through the head meets the 1.75 m plane at t = (h − 1.75)/(h − z_head).
+        t = (h - 1.75) / (h - head_height)
+        x, y, s = bev_world(h, th, fv, 48.0, size)
+        target = np.unravel_index(np.argmin((x - t * x0) ** 2 + (y - t * y0) ** 2), size)
+        peak = np.unravel_index(int(out[0, 0].argmax()), size)
+        assert peak == target
+        assert float(out.sum()) == pytest.approx(1.0, abs=1e-5)
+        if head_height != 1.75:
+            assert math.hypot((t - 1) * x0, (t - 1) * y0) > 2 * s  # the error is visible on the map
+
+
+class _Stub(nn.Module):
+    """A 'model' returning the batch's own maps and pose (magnified like BEV-Net)."""
+
+    def __init__(self, batch: dict, dh: float = 0.0):
+        super().__init__()
+        self.batch = batch
+        self.dh = dh
+        self.p = nn.Parameter(torch.zeros(()))
+
+    def forward(self, image, camera, teacher_forcing=False):
+        b = self.batch
+        return {
+            "head_map": 100 * b["head_map"],
+            "feet_map": 100 * b["feet_map"],
+            "bev_map": 100 * b["bev_map"],
+            "height": b["camera_height"] + self.dh,
+            "pitch": b["camera_angle"],
+        }
+
+
+class TestIVNet:
+    def test_perfect_iv_net_is_the_oracle(self, batch):
+        stub = _Stub(batch)
+        torch.testing.assert_close(baseline_bev("ivnet-head", batch, stub), baseline_bev("cc-oracle", batch))
+        torch.testing.assert_close(
+            baseline_bev("ivnet-feet", batch, stub), baseline_bev("feet-oracle", batch)
+        )
+
+    def test_uses_the_predicted_pose(self, batch):
+        off = baseline_bev("ivnet-head", batch, _Stub(batch, dh=2.0))
+        assert not torch.allclose(off, baseline_bev("cc-oracle", batch))
+
+    def test_errors(self, batch):
+        with pytest.raises(ValueError, match="unknown baseline"):
+            baseline_bev("magic", batch)
+        with pytest.raises(ValueError, match="needs a trained model"):
+            baseline_bev("ivnet-head", batch)
+
+        class NoHead(_Stub):
+            def forward(self, *a, **k):
+                out = super().forward(*a, **k)
+                del out["head_map"]
+                return out
+
+        with pytest.raises(ValueError, match="no head branch"):
+            baseline_bev("ivnet-head", batch, NoHead(batch))
+        assert set(BASELINES) >= {"cc-oracle", "ivnet-head", "ivnet-feet", "feet-oracle", "gt-bev"}
+
+    def test_real_model_runs(self, batch):
+        from sdca_models.bevnet import build_bevnet
+
+        torch.manual_seed(0)
+        out = baseline_bev("ivnet-head", batch, build_bevnet("bevnet-tiny"))
+        assert (
+            out.shape == batch["bev_map"].shape and bool(torch.isfinite(out).all()) and float(out.min()) >= 0
+        )

@@ -1,0 +1,209 @@
+"""Evaluation: the batched pipeline equals evaluate_sdca on single images, perfect and empty predictions
+score as the protocol says, reports and the ``sdca evaluate`` command (baselines, checkpoints, pictures)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+import sdca_geom as g
+from sdca_models.cli import main as cli_main
+from sdca_models.config import EvalConfig, config_from_dict
+from sdca_models.evaluate import baseline_predictor, evaluate, markdown_table, model_predictor, write_report
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    from sdca_models.data.synthetic import SynthConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("tinydata")
+    cfg = SynthConfig(
+        image_size=(64, 96), num_scenes=2, images_per_scene=8, people_range=(1, 12), seed=3, compression=None
+    )
+    generate_dataset(root, cfg, workers=1, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def dataset(data):
+    from sdca_models.data import CityUHKBEV
+
+    return CityUHKBEV(data)  # all 16 images
+
+
+class TestEvaluate:
+    def test_batched_equals_single_image_calls(self, dataset):
+        res = evaluate(baseline_predictor("cc-oracle"), dataset, batch_size=5)
+        assert len(res.rows) == len(dataset)
+        from sdca_models.baselines import warp_density
+
+        for i, row in enumerate(res.rows):
+            it = dataset[i]
+            n = int(it["num_people"])
+            H, W = it["image"].shape[-2:]
+            cam = g.GroundCamera.create(
+                it["camera_height"], it["camera_angle"], it["camera_fu"], it["camera_fv"], W / 2, H / 2
+            )
+            pred = warp_density(it["head_map"][None], cam, 1.75)
+            ref = g.evaluate_sdca(
+                pred,
+                it["bev_map"][None],
+                cam,
+                gt_points=it["world_points"][None, :n],
+                gt_valid=torch.tensor([n]),
+            )
+            stem, idx = dataset.entries[i]
+            assert row["id"] == f"{stem}/{idx}"
+            for k in ("bev_mse", "chamfer", "risk_iou", "global_risk_se", "num_pred", "num_gt"):
+                assert row[k] == pytest.approx(float(ref[k][0]), rel=1e-9, abs=1e-15), (i, k)
+        m = res.metrics
+        assert m["chamfer"] == pytest.approx(sum(r["chamfer"] for r in res.rows) / len(res.rows))
+        assert res.table1["Chamfer D (m)"] == pytest.approx(m["chamfer"])
+        assert res.table1["Local risk IoU %"] == pytest.approx(100 * m["risk_iou"])
+
+    def test_perfect_prediction(self, dataset):
+        res = evaluate(baseline_predictor("gt-bev"), dataset, cfg=EvalConfig(gt_from="peaks"), batch_size=4)
+        for r in res.rows:
+            assert r["bev_mse"] == 0 and r["chamfer"] == 0 and r["risk_iou"] == 1 and r["global_risk_se"] == 0
+
+    def test_empty_prediction(self, dataset):
+        res = evaluate(lambda b: torch.zeros_like(b["bev_map"]), dataset, batch_size=8)
+        for i, r in enumerate(res.rows):
+            it = dataset[i]
+            gt_mask = g.risk_mask(g.risk_map(it["bev_map"][None], it["bev_scale"].reshape(1), 1.5), 1.8)
+            assert r["num_pred"] == 0
+            assert r["chamfer"] == (10.0 if r["num_gt"] > 0 else 0.0)
+            assert r["risk_iou"] == (0.0 if bool(gt_mask.any()) else 1.0)
+            assert r["global_risk_se"] == pytest.approx(r["global_risk_gt"] ** 2)
+
+    def test_bad_predictor_shape(self, dataset):
+        with pytest.raises(ValueError, match="returned shape"):
+            evaluate(lambda b: torch.zeros(1, 1, 8, 8), dataset)
+
+    def test_report_files(self, dataset, tmp_path):
+        res = evaluate(baseline_predictor("cc-oracle"), dataset, name="CC oracle", max_images=6)
+        write_report(res, tmp_path, {"split": "all"})
+        meta = json.loads((tmp_path / "metrics.json").read_text())
+        assert meta["name"] == "CC oracle" and meta["split"] == "all" and meta["num_images"] == 6
+        with (tmp_path / "per_image.csv").open() as fh:
+            rows = list(csv.DictReader(fh))
+        assert len(rows) == 6 and float(rows[2]["chamfer"]) == pytest.approx(res.rows[2]["chamfer"])
+        table = (tmp_path / "table.md").read_text()
+        row = [c.strip() for c in table.splitlines()[2].strip("|").split("|")]
+        m = res.metrics
+        assert row[0] == "CC oracle"
+        expect = [
+            m["bev_mse"] * 1e7,
+            m["chamfer"],
+            m["chamfer_n"] * 100,
+            m["risk_iou"] * 100,
+            m["global_risk_mse"] * 1e4,
+        ]
+        assert [float(c) for c in row[1:6]] == pytest.approx(expect, abs=0.006)
+        assert markdown_table([res, meta]).count("CC oracle") == 2
+
+
+@pytest.mark.slow
+class TestCLI:
+    @pytest.fixture(scope="class")
+    @classmethod
+    def checkpoint(cls, data, tmp_path_factory) -> Path:
+        from sdca_models.train import Trainer
+
+        out = tmp_path_factory.mktemp("run")
+        cfg = config_from_dict(
+            {
+                "out_dir": str(out),
+                "data": {"root": str(data), "batch_size": 2},
+                "model": {"preset": "bevnet-tiny"},
+                "stages": [{"name": "joint", "epochs": 1}],
+                "log": {"progress": False, "plot": False},
+                "runtime": {"device": "cpu", "max_steps": 2},
+            }
+        )
+        Trainer(cfg).fit()
+        return out / "last.pt"
+
+    def test_baseline_with_pictures(self, data, tmp_path, capsys):
+        rc = cli_main(
+            [
+                "evaluate",
+                "--baseline",
+                "cc-oracle",
+                "--data",
+                str(data),
+                "--split",
+                "test",
+                "--out",
+                str(tmp_path),
+                "--pictures",
+                "2",
+                "--quiet",
+            ]
+        )
+        assert rc == 0
+        out = capsys.readouterr().out
+        assert re.search(r"\| cc-oracle \| [\d.]+ \| [\d.]+ \|", out)
+        pics = sorted((tmp_path / "pictures").glob("*.png"))
+        assert len(pics) == 2 and pics[0].read_bytes()[:4] == b"\x89PNG"
+        meta = json.loads((tmp_path / "metrics.json").read_text())
+        assert meta["baseline"] == "cc-oracle" and meta["num_images"] == 3 and meta["split"] == "test"
+
+    def test_checkpoint(self, data, checkpoint, tmp_path, capsys):
+        rc = cli_main(
+            [
+                "evaluate",
+                str(checkpoint),
+                "--data",
+                str(data),
+                "--split",
+                "val",
+                "--out",
+                str(tmp_path / "m"),
+                "--json",
+                "--quiet",
+            ]
+        )
+        assert rc == 0
+        meta = json.loads(capsys.readouterr().out)
+        assert meta["checkpoint_progress"]["step"] == 2 and meta["num_images"] == 3
+        assert meta["pose_height_mae_m"] >= 0 and 0 <= meta["metrics"]["risk_iou"] <= 1
+        rc = cli_main(
+            [
+                "evaluate",
+                str(checkpoint),
+                "--baseline",
+                "ivnet-feet",
+                "--data",
+                str(data),
+                "--out",
+                str(tmp_path / "iv"),
+                "--quiet",
+            ]
+        )
+        assert rc == 0 and (tmp_path / "iv" / "per_image.csv").is_file()
+
+    def test_errors(self, data, tmp_path, capsys):
+        assert cli_main(["evaluate", "--baseline", "ivnet-head", "--data", str(data)]) == 2
+        assert "needs a CHECKPOINT" in capsys.readouterr().err
+        bad = tmp_path / "bad.pt"
+        bad.write_bytes(b"not a checkpoint at all")
+        assert cli_main(["evaluate", str(bad), "--data", str(data)]) == 2
+        assert "bad.pt: not a readable torch checkpoint" in capsys.readouterr().err
+        assert cli_main(["evaluate", "--baseline", "cc-oracle", "--data", str(tmp_path / "none")]) == 2
+
+    def test_teacher_forcing_changes_the_model_prediction(self, data, checkpoint):
+        from sdca_models.data import CityUHKBEV, collate_sdca
+        from sdca_models.train import load_model
+
+        model, _ = load_model(checkpoint)
+        ds = CityUHKBEV(data, split="test")
+        b = collate_sdca([ds[i] for i in range(3)])
+        a = model_predictor(model)(b)
+        t = model_predictor(model, teacher_forcing=True)(b)
+        assert a.shape == t.shape == b["bev_map"].shape and not torch.allclose(a, t)

@@ -1,0 +1,345 @@
+"""The training layer: config loading and overrides, the staged plan of paper §5.1, and a tiny staged run
+(frozen branches stay frozen, logs and plots, best checkpoint, budgets, data generation, the CLI)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from sdca_models.checkpoint import load_checkpoint
+from sdca_models.cli import main as cli_main
+from sdca_models.config import (
+    ConfigError,
+    TrainConfig,
+    apply_overrides,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    parse_override,
+)
+from sdca_models.losses import LOSS_TERMS
+from sdca_models.train import Trainer, build_model, plan_epoch, seed_everything
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    from sdca_models.data.synthetic import SynthConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("tinydata")
+    cfg = SynthConfig(
+        image_size=(64, 96), num_scenes=2, images_per_scene=8, people_range=(1, 12), seed=3, compression=None
+    )
+    generate_dataset(root, cfg, workers=1, progress=False)
+    return root
+
+
+def tiny_config(data: Path, out: Path) -> dict:
+    return {
+        "seed": 2,
+        "out_dir": str(out),
+        "data": {"root": str(data), "batch_size": 2, "hflip": 0.5},
+        "model": {"preset": "bevnet-tiny"},
+        "stages": [
+            {"name": "pretrain", "epochs": 1, "train": ["head", "feet", "pose"], "loss": {"bev": 0.0}},
+            {"name": "bev", "epochs": 1, "train": ["bev"], "teacher_forcing": True},
+            {"name": "joint", "epochs": 1, "train": ["head", "feet", "pose", "bev"]},
+        ],
+        "checkpoint": {"snapshot_every_epochs": 1},
+        "log": {"progress": False, "plot": True},
+        "runtime": {"device": "cpu"},
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# Config
+# --------------------------------------------------------------------------------------------------
+
+
+class TestConfig:
+    def test_defaults_are_the_paper_recipe(self):
+        cfg = TrainConfig()
+        # Paper §5.1 and §4.4, written out by hand.
+        assert (cfg.optim.lr, cfg.optim.gamma, cfg.data.batch_size) == (8e-4, 0.98, 8)
+        assert [(s.name, s.epochs) for s in cfg.stages] == [("pretrain", 50), ("bev", 5), ("joint", 195)]
+        w = cfg.loss
+        assert (w.bev, w.head, w.feet, w.angle, w.height, w.alpha, w.magnification) == (
+            8.0,
+            1.0,
+            1.0,
+            2.0,
+            0.02,
+            1.25e-6,
+            100.0,
+        )
+
+    def test_paper_config_file(self):
+        cfg = load_config(REPO / "configs" / "bevnet.toml")
+        assert cfg.model.preset == "bevnet"
+        assert config_to_dict(cfg)["stages"] == config_to_dict(TrainConfig())["stages"]
+        assert config_to_dict(cfg)["loss"] == config_to_dict(TrainConfig())["loss"]
+        assert (cfg.optim.lr, cfg.optim.gamma, cfg.data.batch_size) == (8e-4, 0.98, 8)
+
+    @pytest.mark.parametrize("name", ["bevnet-small.toml", "acceptance-small.toml"])
+    def test_shipped_configs_load(self, name):
+        cfg = load_config(REPO / "configs" / name)
+        assert cfg.model.preset == "bevnet-small"
+
+    def test_toml_and_yaml_agree(self, tmp_path):
+        yaml = pytest.importorskip("yaml")
+        d = {
+            "seed": 3,
+            "optim": {"lr": 1e-3, "betas": [0.8, 0.9]},
+            "stages": [{"name": "a", "epochs": 2, "train": ["bev"], "loss": {"head": 0.5}}],
+        }
+        (tmp_path / "c.yaml").write_text(yaml.safe_dump(d))
+        (tmp_path / "c.toml").write_text(
+            "seed = 3\n[optim]\nlr = 1e-3\nbetas = [0.8, 0.9]\n"
+            '[[stages]]\nname = "a"\nepochs = 2\ntrain = ["bev"]\nloss = { head = 0.5 }\n'
+        )
+        a, b = load_config(tmp_path / "c.yaml"), load_config(tmp_path / "c.toml")
+        assert config_to_dict(a) == config_to_dict(b)
+        assert a.optim.betas == (0.8, 0.9) and a.stages[0].loss == {"head": 0.5}
+
+    def test_round_trip(self):
+        cfg = load_config(REPO / "configs" / "bevnet-small.toml")
+        assert config_to_dict(config_from_dict(config_to_dict(cfg))) == config_to_dict(cfg)
+
+    def test_overrides(self):
+        cfg = load_config(
+            None,
+            [
+                "optim.lr=4e-4",
+                "data.hflip=0",
+                "stages.1.epochs=3",
+                "model.arch.use_feet=false",
+                "out_dir=runs/x",
+                "optim.betas=[0.5, 0.6]",
+                'model.preset="bevnet-tiny"',
+            ],
+        )
+        assert cfg.optim.lr == 4e-4 and isinstance(cfg.data.hflip, float) and cfg.data.hflip == 0.0
+        assert cfg.stages[1].epochs == 3 and cfg.model.arch == {"use_feet": False}
+        assert cfg.out_dir == "runs/x" and cfg.optim.betas == (0.5, 0.6) and cfg.model.preset == "bevnet-tiny"
+        assert parse_override("a.b=1") == (["a", "b"], 1)
+        assert apply_overrides({"x": {"y": 1}}, ["x.y=2"]) == {"x": {"y": 2}}
+
+    @pytest.mark.parametrize(
+        ("override", "message"),
+        [
+            ("optim.lrr=1", r"optim\.lrr"),
+            ("data.batch_size=2.5", r"data\.batch_size: expected an integer"),
+            ("data.hflip=true", r"data\.hflip: expected a number"),
+            ("data.hflip=1.5", r"data\.hflip: expected a probability"),
+            ("stages.9.epochs=1", r"stages\.9: expected an index"),
+            ('stages.0.train=["head", "legs"]', r"stages\.0: unknown branch 'legs'"),
+            ("stages.0.loss.beta=1", r"stages\.0\.loss: unknown loss weight"),
+            ("model.arch.vgg_depth=3", r"model\.arch: unknown BEVNetConfig fields \['vgg_depth'\]"),
+            ('model.preset="huge"', r"model\.preset: expected one of"),
+            ('runtime.amp="fp8"', r"runtime\.amp"),
+            ('checkpoint.best_metric="accuracy"', r"checkpoint\.best_metric"),
+            ("optim.lr", r"expected KEY=VALUE"),
+        ],
+    )
+    def test_bad_settings_name_the_field(self, override, message):
+        with pytest.raises(ConfigError, match=message):
+            load_config(None, [override])
+
+    def test_missing_file(self, tmp_path):
+        with pytest.raises(ConfigError, match="no such config file"):
+            load_config(tmp_path / "none.toml")
+        (tmp_path / "bad.toml").write_text("seed = [")
+        with pytest.raises(ConfigError, match="not valid TOML"):
+            load_config(tmp_path / "bad.toml")
+
+
+# --------------------------------------------------------------------------------------------------
+# The staged plan
+# --------------------------------------------------------------------------------------------------
+
+
+class TestPlan:
+    def test_paper_schedule(self):
+        cfg = TrainConfig()
+        expect = {
+            0: ("head", "feet", "pose"),
+            49: ("head", "feet", "pose"),
+            50: ("bev",),
+            54: ("bev",),
+            55: ("bev",),
+            56: ("pose", "bev"),
+            57: ("feet", "pose", "bev"),
+            58: ("head", "feet", "pose", "bev"),
+            249: ("head", "feet", "pose", "bev"),
+        }
+        for e, trainable in expect.items():
+            p = plan_epoch(cfg, e)
+            assert p.trainable == trainable, e
+            assert p.lr_epoch == e  # one exponential schedule over the whole run
+        assert plan_epoch(cfg, 10).weights.bev == 0.0 and plan_epoch(cfg, 50).weights.bev == 8.0
+        assert not plan_epoch(cfg, 10).track_best and plan_epoch(cfg, 50).track_best
+        assert plan_epoch(cfg, 49).last_of_stage and not plan_epoch(cfg, 48).last_of_stage
+        with pytest.raises(ValueError, match="outside"):
+            plan_epoch(cfg, 250)
+
+    def test_restart_lr(self):
+        cfg = load_config(None, ["stages.2.restart_lr=true"])
+        assert plan_epoch(cfg, 54).lr_epoch == 54 and plan_epoch(cfg, 55).lr_epoch == 0
+        assert plan_epoch(cfg, 60).lr_epoch == 5
+
+    def test_bev_trained_with_zero_weight_is_refused(self):
+        cfg = load_config(None, ['stages.0.train=["bev"]'])
+        with pytest.raises(ConfigError, match="BEV loss weight is 0"):
+            plan_epoch(cfg, 0)
+
+
+# --------------------------------------------------------------------------------------------------
+# A tiny staged run
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    cfg = config_from_dict(tiny_config(tiny_data, out))
+    summary = Trainer(cfg).fit()
+    seed_everything(cfg.seed)
+    init = build_model(cfg).state_dict()
+    return out, cfg, summary, init
+
+
+def _branch_keys(state: dict, branch: str) -> list[str]:
+    prefixes = {
+        "bev": ("attention.", "bev_decoder."),
+        "head": ("head.",),
+        "feet": ("feet.",),
+        "pose": ("pose.",),
+    }
+    return [k for k in state if k.startswith(prefixes[branch])]
+
+
+@pytest.mark.slow
+class TestTinyRun:
+    def test_summary(self, tiny_run):
+        out, _, summary, _ = tiny_run
+        assert summary["status"] == "finished" and summary["epoch"] == 3
+        assert summary["step"] == 3 * 5  # 10 training images, batch 2
+        assert load_checkpoint(out / "last.pt")["progress"]["finished"]
+
+    def test_frozen_branches_do_not_change(self, tiny_run):
+        out, _, _, init = tiny_run
+        e1 = load_checkpoint(out / "epoch_0001.pt")["model"]  # after pretraining
+        e2 = load_checkpoint(out / "epoch_0002.pt")["model"]  # after the BEV stage
+        e3 = load_checkpoint(out / "epoch_0003.pt")["model"]  # after the joint stage
+        for k in _branch_keys(init, "bev"):  # frozen (and in eval mode: running stats too) in pretraining
+            assert torch.equal(e1[k], init[k]), k
+        for b in ("head", "feet", "pose"):
+            assert any(not torch.equal(e1[k], init[k]) for k in _branch_keys(init, b)), b
+            for k in _branch_keys(init, b):  # frozen in the BEV stage
+                assert torch.equal(e2[k], e1[k]), k
+            assert any(not torch.equal(e3[k], e2[k]) for k in _branch_keys(init, b)), b
+        assert any(not torch.equal(e2[k], e1[k]) for k in _branch_keys(init, "bev"))
+
+    def test_logs(self, tiny_run):
+        out, cfg, _, _ = tiny_run
+        rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+        steps = [r for r in rows if r["kind"] == "step"]
+        epochs = [r for r in rows if r["kind"] == "epoch"]
+        assert [r["step"] for r in steps] == list(range(1, 16))
+        assert all(set(LOSS_TERMS) <= set(r) and math.isfinite(r["loss"]) for r in steps)
+        assert [r["stage"] for r in epochs] == ["pretrain", "bev", "joint"]
+        for e, r in enumerate(epochs):
+            assert r["lr"] == pytest.approx(8e-4 * 0.98**e)
+            for k in (
+                "train/loss",
+                "val/loss",
+                "val/bev",
+                "val/chamfer",
+                "val/risk_iou",
+                "val/sdca_bev_mse",
+                "val/height_abs",
+            ):
+                assert math.isfinite(r[k]), k
+        # Each logged step loss is the weighted sum of its terms (pretraining: no BEV term).
+        w = cfg.loss
+        for r in steps:
+            bev_w = 0.0 if r["stage"] == "pretrain" else w.bev
+            total = bev_w * r["bev"] + w.head * r["head"] + w.feet * r["feet"] + w.pose * r["pose"]
+            assert r["loss"] == pytest.approx(total, rel=1e-5)
+        with (out / "steps.csv").open() as fh:
+            assert len(list(csv.DictReader(fh))) == 15
+        with (out / "epochs.csv").open() as fh:
+            assert [r["stage"] for r in csv.DictReader(fh)] == ["pretrain", "bev", "joint"]
+        assert (out / "loss_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert json.loads((out / "summary.json").read_text())["status"] == "finished"
+
+    def test_best_checkpoint_only_when_bev_is_trained(self, tiny_run):
+        out, _, summary, _ = tiny_run
+        best = load_checkpoint(out / "best.pt")
+        assert summary["best"]["epoch"] in (2, 3) and summary["best"]["metric"] == "chamfer"
+        rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+        chamfer = {r["epoch"]: r["val/chamfer"] for r in rows if r["kind"] == "epoch"}
+        assert summary["best"]["value"] == pytest.approx(min(chamfer[2], chamfer[3]))
+        assert best["progress"]["epoch"] == summary["best"]["epoch"]
+
+    def test_reproducible(self, tiny_run, tiny_data, tmp_path):
+        out, _, _, _ = tiny_run
+        d = tiny_config(tiny_data, tmp_path / "again")
+        d["runtime"]["max_steps"] = 5
+        Trainer(config_from_dict(d)).fit()
+        a = load_checkpoint(out / "epoch_0001.pt")["model"]
+        b = load_checkpoint(tmp_path / "again" / "last.pt")["model"]
+        assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.slow
+class TestBudgetsAndErrors:
+    def test_time_budget_stops_with_checkpoint(self, tiny_data, tmp_path):
+        d = tiny_config(tiny_data, tmp_path / "t")
+        d["runtime"]["max_minutes"] = 1e-6
+        s = Trainer(config_from_dict(d)).fit()
+        assert s["status"] == "stopped" and s["step"] == 1
+        assert load_checkpoint(tmp_path / "t" / "last.pt")["progress"]["step"] == 1
+
+    def test_non_finite_loss_raises(self, tiny_data, tmp_path, monkeypatch):
+        import sdca_models.train as tr
+
+        real = tr.bevnet_loss
+
+        def nan_loss(*a, **k):
+            out = real(*a, **k)
+            out["loss"] = out["loss"] * float("nan")
+            return out
+
+        monkeypatch.setattr(tr, "bevnet_loss", nan_loss)
+        with pytest.raises(FloatingPointError, match=r"non-finite loss at step 1 .*last checkpoint"):
+            Trainer(config_from_dict(tiny_config(tiny_data, tmp_path / "n"))).fit()
+
+    def test_batch_larger_than_data(self, tiny_data, tmp_path):
+        d = tiny_config(tiny_data, tmp_path / "b")
+        d["data"]["batch_size"] = 64
+        with pytest.raises(ConfigError, match="larger than the 10 training images"):
+            Trainer(config_from_dict(d)).fit()
+
+    def test_generates_missing_data_and_cli(self, tmp_path, capsys):
+        cfg = tmp_path / "c.toml"
+        cfg.write_text(
+            f'out_dir = "{tmp_path / "out"}"\n[data]\nroot = "{tmp_path / "gen"}"\nbatch_size = 2\n'
+            '[model]\npreset = "bevnet-tiny"\n[[stages]]\nname = "joint"\nepochs = 1\n'
+            '[synth]\npreset = "small"\nimage_size = [64, 96]\nnum_scenes = 2\nimages_per_scene = 6\n'
+            "people_range = [1, 6]\nworkers = 1\n"
+        )
+        assert cli_main(["train", str(cfg), "--max-steps", "2", "--quiet", "--device", "cpu"]) == 0
+        summary = json.loads(capsys.readouterr().out)
+        assert summary["status"] == "stopped" and summary["step"] == 2
+        assert len(list((tmp_path / "gen").glob("scene_*.h5"))) == 2
+        assert cli_main(["train", str(cfg), "--set", "optim.lr=-1"]) == 2
+        assert "optim.lr: expected > 0" in capsys.readouterr().err
+        assert cli_main(["train", str(cfg), "--resume", "--out", str(tmp_path / "nothing")]) == 2
+        assert "no such checkpoint" in capsys.readouterr().err
