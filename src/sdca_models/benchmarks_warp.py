@@ -347,6 +347,12 @@ def table(results: dict) -> str:
         f"{results['load_after'][0]:.1f} after{' (--quick)' if results['quick'] else ''}.",
         "",
     ]
+    if max(results["load_before"][0], results["load_after"][0]) > 0.5 * (mi["cores"] or 1):
+        lines += [
+            "*Measured on a shared machine (other jobs were running): absolute times and the ratios are "
+            "noisy; re-run on a quiet machine for reference numbers.*",
+            "",
+        ]
     for wl, r in results["workloads"].items():
         s = r["shape"]
         lines += [
@@ -373,9 +379,31 @@ def table(results: dict) -> str:
         "Ratios are each method's median time over `sdca bev_warp`'s (> 1: bev_warp is faster; for the "
         "memory floor < 1 is expected). Forward under `torch.no_grad`; fwd+bwd computes the gradients of the "
         "features and of the pose (bev_warp), grid (grid_sample, naive) or matrices (kornia). "
-        "Kornia's warp has no depth test, hence its difference behind the camera.",
+        "Kornia's warp has no depth test, hence its difference behind the camera. Forward peak: the PyTorch "
+        "profiler's CPU allocator records (`profile_memory=True`), the most bytes held during the call minus "
+        "those held before (inputs excluded, every output, temporary and kernel workspace included). "
+        "Max abs diff: each method's forward against bev_warp's on unit-variance features (the float32 "
+        "grid_sample paths are off by ~1e-4 themselves; bev_warp is within 1e-5 of the float64 reference).",
     ]
+    if "bevnet" in results["workloads"]:
+        lines += ["", targets(results["workloads"]["bevnet"])]
+    lines += ["", "Design, decisions and the alternatives measured: `docs/warp.md`."]
     return "\n".join(lines)
+
+
+def targets(r: dict) -> str:
+    """Issue 3's targets at the BEV-Net workload, evaluated on this run."""
+    of, ob = r["fwd"][OURS]["median_s"], r["fwd_bwd"][OURS]["median_s"]
+    best_f = min(r["fwd"][k]["median_s"] for k in (GS_CAT, GS_EXP) if k in r["fwd"])
+    best_b = min(r["fwd_bwd"][k]["median_s"] for k in (GS_CAT, GS_EXP) if k in r["fwd_bwd"])
+    floor = r["fwd"][FLOOR]["median_s"]
+    verdict = lambda ok: "met" if ok else "**not met**"
+    return (
+        f"Targets (issue 3, BEV-Net workload, this run): forward ≥ 2.5× faster than the best grid_sample "
+        f"path — {best_f / of:.2f}× ({verdict(best_f / of >= 2.5)}); forward+backward ≥ 3× — "
+        f"{best_b / ob:.2f}× ({verdict(best_b / ob >= 3)}); forward within 2× of the memory floor — "
+        f"{of / floor:.2f}× ({verdict(of / floor <= 2)})."
+    )
 
 
 def _atomic_write(path: Path, text: str) -> None:
