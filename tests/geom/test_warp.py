@@ -364,6 +364,19 @@ class TestWarpHomography:
         out = g.warp_homography(x, Hm, dsize)
         torch.testing.assert_close(out, grid_sample_warp(x, Hm, dsize), rtol=0, atol=1e-10)
 
+    def test_matches_kornia_homography_warp(self):
+        # Kornia's destination->source warp in pixel coordinates, where every w > 0 (Kornia ignores w).
+        from kornia.geometry.transform import homography_warp
+
+        gen = torch.Generator().manual_seed(11)
+        x = torch.randn(2, 3, 20, 24, dtype=f64, generator=gen)
+        Hm = torch.eye(3, dtype=f64) + 0.05 * torch.randn(2, 3, 3, dtype=f64, generator=gen)
+        Hm[:, 2, :2] = 0.002 * torch.rand(2, 2, dtype=f64, generator=gen)
+        out = g.warp_homography(x, Hm, (18, 22))
+        kw = homography_warp(x, Hm, (18, 22), align_corners=True, normalized_coordinates=False)
+        torch.testing.assert_close(out, kw, rtol=0, atol=1e-9)
+        assert (out != 0).float().mean() > 0.5
+
     def test_min_depth(self):
         x = torch.ones(1, 1, 5, 5, dtype=f64)
         Hm = torch.eye(3, dtype=f64)[None].clone()
