@@ -468,3 +468,15 @@ def test_model_info_command(capsys):
     assert main(["model-info", "--preset", "bevnet-tiny", "--no-group"]) == 0
     assert "bev.attention" not in capsys.readouterr().out
     assert main(["model-info", "--preset", "nope"]) == 2
+
+
+def test_with_the_data_layer_batch():
+    # The batch contract: the data layer's camera_from_batch feeds the model, its maps feed the loss.
+    from sdca_models.data import camera_from_batch
+
+    batch = make_batch(2)
+    cam = camera_from_batch(batch)
+    torch.testing.assert_close(cam.fu, make_camera(2).fu)
+    net = build_bevnet("bevnet-tiny")
+    terms = bevnet_loss(net(batch["image"], cam, teacher_forcing=True), batch)
+    assert torch.isfinite(terms["loss"]) and terms["loss"] > 0
