@@ -1,0 +1,114 @@
+import csv
+import io
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import sdca_geom as g
+from sdca_models import analytics as A
+
+F64 = torch.float64
+
+
+def _camera(B=1):
+    return g.GroundCamera.from_fov(
+        torch.full((B,), 6.0, dtype=F64), torch.full((B,), 0.8, dtype=F64), (384, 512)
+    )
+
+
+def _disc_sum(bev_map: np.ndarray, u: int, v: int, r: float) -> float:
+    H, W = bev_map.shape
+    total = 0.0
+    for dv in range(-math.ceil(r), math.ceil(r) + 1):
+        for du in range(-math.ceil(r), math.ceil(r) + 1):
+            if du * du + dv * dv <= r * r and 0 <= v + dv < H and 0 <= u + du < W:
+                total += bev_map[v + dv, u + du]
+    return total
+
+
+def test_known_layout():
+    cam = _camera()
+    xc = float(cam.bev_center()[0, 0])
+    world = torch.tensor([[xc, 0.0], [xc + 1.0, 0.0], [xc - 3.0, 2.5]], dtype=F64)
+    (rep,), maps = A.analyze_world_points([world], cam, (384, 512))
+    assert rep.num_people == 3
+    assert [(i, j) for i, j, _ in rep.violating_pairs] == [(0, 1)]
+    assert rep.violating_pairs[0][2] == pytest.approx(1.0)
+    assert [p.neighbours for p in rep.people] == [1, 1, 0]
+    assert rep.num_in_violation == 2
+    np.testing.assert_allclose([[p.x_m, p.y_m] for p in rep.people], world.numpy())
+    # local risk = the map's mass within d0 of each person's pixel (brute force)
+    r = 1.5 / rep.metres_per_bev_px
+    m = maps[0, 0].numpy()
+    for p in rep.people:
+        ref = _disc_sum(m, math.floor(p.u_bev + 0.5), math.floor(p.v_bev + 0.5), r)
+        assert p.risk == pytest.approx(ref, rel=1e-6)
+    assert [round(p.risk) for p in rep.people] == [2, 2, 1]
+    assert rep.compliance["risk<2"] == pytest.approx(1 / 3)
+    assert rep.compliance["risk<5"] == 1.0
+    # image positions are the ground points' projections
+    uv, _ = cam.world_to_image(world[None])
+    np.testing.assert_allclose([[p.u_img, p.v_img] for p in rep.people], uv[0].numpy(), rtol=1e-9)
+    # global risk: mass under the mask / area of the map
+    mask = g.risk_mask(g.risk_map(maps, rep.metres_per_bev_px))
+    expected = float((maps * mask).sum()) / (384 * 512 * rep.metres_per_bev_px**2)
+    assert rep.global_risk_per_m2 == pytest.approx(expected)
+
+
+def test_people_outside_the_bev_region_are_left_out():
+    cam = _camera()
+    xc = float(cam.bev_center()[0, 0])
+    world = torch.tensor([[xc, 0.0], [xc + 500.0, 0.0]], dtype=F64)
+    (rep,), _ = A.analyze_world_points([world], cam, (384, 512))
+    assert rep.num_people == 1
+
+
+def test_bev_map_analysis_recovers_positions():
+    cam = _camera(2)
+    xc = float(cam.bev_center()[0, 0])
+    worlds = [torch.tensor([[xc + 2.0, 1.0], [xc - 2.0, -3.0]], dtype=F64), torch.zeros(0, 2, dtype=F64)]
+    _, maps = A.analyze_world_points(worlds, cam, (384, 512))
+    reps = A.analyze_bev_maps(maps.float(), cam, names=["a", "b"])
+    assert [r.image for r in reps] == ["a", "b"] and reps[1].num_people == 0
+    got = sorted((p.x_m, p.y_m) for p in reps[0].people)
+    want = sorted(map(tuple, worlds[0].tolist()))
+    s = reps[0].metres_per_bev_px
+    np.testing.assert_allclose(got, want, atol=0.5 * math.sqrt(2) * s)
+
+
+def test_summary_csv_and_pictures(tmp_path):
+    cam = _camera(2)
+    xc = float(cam.bev_center()[0, 0])
+    worlds = [
+        torch.tensor([[xc, 0.0], [xc + 0.8, 0.0], [xc + 0.4, 0.6]], dtype=F64),
+        torch.tensor([[xc, 0.0]], dtype=F64),
+    ]
+    reps, maps = A.analyze_world_points(worlds, cam, (384, 512), names=["crowded", "alone"])
+    summ = A.summarize(reps, top_k=1)
+    assert summ.num_people == 4 and summ.num_images == 2
+    assert sum(summ.individual_risk_histogram["counts"]) == 4
+    assert summ.share_in_violation == pytest.approx(3 / 4)
+    assert summ.riskiest_images[0]["image"] == "crowded"
+    assert "| images | 2 |" in summ.markdown()
+    rows = list(csv.DictReader(io.StringIO(A.people_csv(reps))))
+    assert (
+        len(rows) == 4
+        and rows[0]["image"] == "crowded"
+        and float(rows[3]["x_m"]) == pytest.approx(xc, abs=1e-3)
+    )
+    img = np.zeros((384, 512, 3), dtype=np.uint8)
+    p1 = A.save_analysis_picture(img, cam[0], maps[:1], reps[0], tmp_path / "a.png")
+    p2 = A.save_risk_histogram(summ, tmp_path / "h.png")
+    for p in (p1, p2):
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="camera has batch size 1 but bev_map has 2"):
+        A.analyze_bev_maps(torch.zeros(2, 1, 8, 8), _camera(1))
+    with pytest.raises(ValueError, match="bev_map must be a"):
+        A.analyze_bev_maps(torch.zeros(8, 8), _camera(1))
+    with pytest.raises(ValueError, match="one \\(K, 2\\) tensor per camera"):
+        A.analyze_world_points([], _camera(1), (8, 8))
