@@ -1,9 +1,22 @@
-"""``sdca demo``: the main job on the embedded synthetic default."""
+"""``sdca demo``: the main job on the embedded synthetic default.
+
+1. the geometry of a default CityUHK-X camera (metres per BEV pixel, the BEV region on the ground, where
+   its corners fall in the image);
+2. a few synthetic crowd scenes (384×512, exact ground truth) written in the CityUHK-X-BEV format;
+3. the social-distancing analysis of every image — people in metres, pairs closer than 1.5 m, local and
+   global risk, compliance shares — from the feet positions (what a per-person detector gives), or from a
+   trained BEV-Net with ``--checkpoint``;
+4. the evaluation protocol of the paper (Table 1 columns) for the CC oracle, a feet oracle and the
+   checkpoint if given;
+5. pictures, a markdown report, JSON and CSV in ``--out``.
+"""
 
 from __future__ import annotations
 
 import argparse
 import math
+import sys
+import time
 
 
 def _geometry_report(height: float, pitch_deg: float, image_size: tuple[int, int]) -> str:
@@ -46,16 +59,167 @@ def _geometry_report(height: float, pitch_deg: float, image_size: tuple[int, int
 
 
 def _run(args: argparse.Namespace) -> int:
-    print(_geometry_report(args.height, args.pitch, (args.image_height, args.image_width)))
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from sdca_models import analytics as A
+    from sdca_models.data import CityUHKBEV, camera_from_batch, collate_sdca
+    from sdca_models.data.synthetic import SynthConfig, generate_dataset
+
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    quiet = args.quiet
+    say = (lambda *a: None) if quiet else print
+    say(_geometry_report(args.height, args.pitch, (args.image_height, args.image_width)))
+
+    # 1. data
+    data_dir = out / "data"
+    if (data_dir / "splits.json").exists() and not args.regenerate:
+        say(f"\nsynthetic scenes: reusing {data_dir} (--regenerate to write them again)")
+    else:
+        say(f"\nsynthetic scenes: {args.scenes} scenes x {args.images_per_scene} images -> {data_dir}")
+        cfg = SynthConfig.preset(
+            "default",
+            num_scenes=args.scenes,
+            images_per_scene=args.images_per_scene,
+            image_size=(args.image_height, args.image_width),
+            bev_size=(args.image_height, args.image_width),
+            seed=args.seed,
+        )
+        generate_dataset(data_dir, cfg, progress=not quiet)
+    raw = CityUHKBEV(data_dir, split=None, normalize=False)
+    names = [f"{s}/{i}" for s, i in raw.entries]
+
+    # 2. analysis of every image
+    model = None
+    if args.checkpoint:
+        from sdca_models.checkpoint import CheckpointError
+        from sdca_models.train import load_model
+
+        try:
+            model, ckpt = load_model(args.checkpoint)
+        except CheckpointError as exc:
+            print(f"sdca demo: {exc}", file=sys.stderr)
+            return 2
+        magnification = float(ckpt["config"].get("loss", {}).get("magnification", 100.0))
+        model.eval()
+        norm = CityUHKBEV(data_dir, split=None, normalize=True)
+    source = "BEV-Net " + Path(args.checkpoint).name if model is not None else "the annotated feet positions"
+    say(f"analysing {len(raw)} images from {source}")
+    reports, pictures = [], []
+    for i in tqdm(range(len(raw)), desc="analyse", disable=quiet, leave=False):
+        batch = collate_sdca([raw[i]])
+        cam = camera_from_batch(batch)
+        if model is None:
+            k = int(batch["num_people"][0])
+            (rep,), bev = A.analyze_world_points(
+                [batch["world_points"][0, :k]], cam, tuple(batch["bev_map"].shape[-2:]), names=[names[i]]
+            )
+        else:
+            from sdca_models.bevnet import density
+
+            with torch.no_grad():
+                pred = model(collate_sdca([norm[i]])["image"], cam.to(torch.float32))
+            bev = density(pred["bev_map"], magnification)
+            if args.predicted_pose:
+                # The BEV grid the model was trained on is the true camera's; with the predicted pose the
+                # metres follow what the network believes, as they must on images without a known pose.
+                cam = cam.with_pose(pred["height"].double(), pred["pitch"].double())
+            (rep,) = A.analyze_bev_maps(bev, cam, names=[names[i]])
+        reports.append(rep)
+        if len(pictures) < args.pictures:
+            img = (batch["image"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+            pictures.append(
+                A.save_analysis_picture(
+                    img, cam, bev, rep, out / "pictures" / f"{i:03d}_{names[i].replace('/', '_')}.png"
+                )
+            )
+    summary = A.summarize(reports)
+    A.write_json(out / "summary.json", summary.to_dict())
+    A.write_json(out / "images.json", [r.to_dict() for r in reports])
+    A.write_text(out / "people.csv", A.people_csv(reports))
+    hist = A.save_risk_histogram(summary, out / "risk_histogram.png")
+
+    # 3. the evaluation protocol on the same images (Table 1 columns)
+    table = ""
+    if not args.no_eval:
+        from sdca_models.evaluate import baseline_predictor, evaluate, markdown_table, model_predictor
+
+        ds = CityUHKBEV(data_dir, split=None, normalize=True)
+        results = [
+            evaluate(baseline_predictor(b), ds, name=b, batch_size=4) for b in ("cc-oracle", "feet-oracle")
+        ]
+        if model is not None:
+            results.append(
+                evaluate(
+                    model_predictor(model, magnification=magnification), ds, name="BEV-Net", batch_size=4
+                )
+            )
+        table = markdown_table(results)
+
+    lines = [
+        "# sdca demo",
+        "",
+        f"{len(reports)} synthetic images, analysed from {source}. Safe distance 1.5 m, risk threshold 1.8.",
+        "",
+        "## Summary",
+        "",
+        summary.markdown(),
+        "",
+        "## Per image",
+        "",
+        "| image | camera h (m) / pitch (°) | m per BEV px | people | closer than 1.5 m to someone | "
+        "violating pairs | global risk (1/m²) |",
+        "|---|---|---:|---:|---:|---:|---:|",
+        *[
+            f"| {r.image} | {r.camera_height_m:.1f} / {r.camera_pitch_deg:.1f} | {r.metres_per_bev_px:.3f} | "
+            f"{r.num_people} | {r.num_in_violation} | {len(r.violating_pairs)} | {r.global_risk_per_m2:.4f} |"
+            for r in reports
+        ],
+    ]
+    if table:
+        lines += ["", "## Evaluation protocol (paper Table 1 columns) on these images", "", table]
+    lines += ["", "Pictures: " + ", ".join(p.name for p in pictures), f"Risk histogram: {hist.name}", ""]
+    report_md = A.write_text(out / "report.md", "\n".join(lines))
+
+    say("")
+    say(summary.markdown())
+    if table:
+        say("")
+        say(table)
+    say(
+        f"\nwrote {report_md}, summary.json, images.json, people.csv, {hist.name} and {len(pictures)} "
+        f"pictures in {out} ({time.perf_counter() - t0:.1f} s)"
+    )
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    demo = sub.add_parser("demo", help="run the main job on the embedded synthetic default")
-    demo.add_argument("--height", type=float, default=8.0, help="camera height in metres (default 8)")
-    demo.add_argument(
-        "--pitch", type=float, default=35.0, help="pitch below the horizon in degrees (default 35)"
+    demo = sub.add_parser(
+        "demo",
+        help="run the main job on the embedded synthetic default",
+        description="Generate a few synthetic crowd scenes, assess social distancing in each (metres, risk "
+        "maps, violating pairs, compliance), score the paper's protocol, and write pictures and reports.",
     )
+    demo.add_argument("--out", default="sdca-demo", help="output folder (default ./sdca-demo)")
+    demo.add_argument("--scenes", type=int, default=2, help="synthetic scenes (default 2)")
+    demo.add_argument("--images-per-scene", type=int, default=3, help="images per scene (default 3)")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--regenerate", action="store_true", help="write the synthetic scenes again")
+    demo.add_argument("--checkpoint", help="a trained BEV-Net checkpoint (sdca train) to analyse with")
+    demo.add_argument(
+        "--predicted-pose",
+        action="store_true",
+        help="with --checkpoint: convert to metres with the predicted camera pose instead of the true one",
+    )
+    demo.add_argument("--pictures", type=int, default=3, help="analysis pictures to draw (default 3)")
+    demo.add_argument("--no-eval", action="store_true", help="skip the evaluation-protocol table")
+    demo.add_argument("--height", type=float, default=8.0, help="camera height for the geometry summary (m)")
+    demo.add_argument("--pitch", type=float, default=35.0, help="camera pitch for the geometry summary (deg)")
     demo.add_argument("--image-height", type=int, default=384)
     demo.add_argument("--image-width", type=int, default=512)
+    demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(func=_run)
