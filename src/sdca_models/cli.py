@@ -14,6 +14,7 @@ from . import __version__
 #: belong inside the command's function).
 COMMANDS = [
     "demo",
+    "analyze",
     "synth",
     "train",
     "evaluate",

@@ -1,0 +1,163 @@
+"""``sdca analyze IMAGE... --checkpoint CKPT``: social-distancing analysis of camera images.
+
+For public-health readers with their own camera images: a trained BEV-Net predicts the camera pose (or
+takes it from ``--height``/``--pitch``) and the BEV map of people; the analysis reports people in metres,
+pairs closer than the safe distance, local and global risk and compliance shares, as pictures
+(``pictures/*.png``), ``report.md``, ``summary.json``, ``images.json`` and ``people.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+
+def _load_image(path, size):
+    import numpy as np
+    from skimage import io, transform
+    from skimage.color import gray2rgb, rgba2rgb
+
+    img = io.imread(path)
+    if img.ndim == 2:
+        img = gray2rgb(img)
+    elif img.shape[-1] == 4:
+        img = (rgba2rgb(img) * 255).round().astype(np.uint8)
+    if img.ndim != 3 or img.shape[-1] != 3:
+        raise ValueError(f"{path}: expected an RGB image, got an array of shape {img.shape}")
+    if tuple(img.shape[:2]) != tuple(size):
+        img = transform.resize(img, size, order=1, anti_aliasing=True, preserve_range=True)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import torch
+    from tqdm import tqdm
+
+    import sdca_geom as g
+    from sdca_models import analytics as A
+    from sdca_models.bevnet import density
+    from sdca_models.checkpoint import CheckpointError
+    from sdca_models.data import IMAGENET_MEAN, IMAGENET_STD
+    from sdca_models.train import load_model
+
+    if (args.height is None) != (args.pitch is None):
+        print(
+            "sdca analyze: give both --height and --pitch, or neither (then the model predicts them)",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        model, ckpt = load_model(args.checkpoint)
+    except CheckpointError as exc:
+        print(f"sdca analyze: {exc}", file=sys.stderr)
+        return 2
+    model.eval()
+    magnification = float(ckpt["config"].get("loss", {}).get("magnification", 100.0))
+    H, W = args.size
+    if H % 8 or W % 8:
+        print(f"sdca analyze: --size must be multiples of 8, got {H} {W}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(3, 1, 1)
+    fu = g.focal_from_fov(W, args.fov[0])
+    fv = g.focal_from_fov(H, args.fov[1])
+    reports, pictures = [], []
+    for i, path in enumerate(tqdm(args.images, desc="analyse", disable=args.quiet, leave=False)):
+        try:
+            img = _load_image(path, (H, W))
+        except (OSError, ValueError) as exc:
+            print(f"sdca analyze: cannot read {path}: {exc}", file=sys.stderr)
+            return 2
+        x = ((torch.from_numpy(img).permute(2, 0, 1).float() / 255 - mean) / std)[None]
+        given = args.height is not None
+        cam = g.GroundCamera.create(
+            args.height if given else 8.0, math.radians(args.pitch) if given else 0.6, fu, fv, W / 2, H / 2
+        )
+        with torch.no_grad():
+            pred = model(x, cam, teacher_forcing=given)
+        if not given:
+            cam = cam.with_pose(pred["height"], pred["pitch"])
+        bev = density(pred["bev_map"], magnification)
+        name = Path(path).name
+        (rep,) = A.analyze_bev_maps(
+            bev, cam, names=[name], safe_distance=args.safe_distance, risk_threshold=args.risk_threshold
+        )
+        reports.append(rep)
+        if len(pictures) < args.pictures:
+            pictures.append(
+                A.save_analysis_picture(
+                    img, cam, bev.double(), rep, out / "pictures" / f"{i:03d}_{Path(path).stem}.png"
+                )
+            )
+    summary = A.summarize(reports)
+    A.write_json(out / "summary.json", summary.to_dict())
+    A.write_json(out / "images.json", [r.to_dict() for r in reports])
+    A.write_text(out / "people.csv", A.people_csv(reports))
+    A.save_risk_histogram(summary, out / "risk_histogram.png")
+    pose = "given" if args.height is not None else "predicted by the model"
+    rows = [
+        f"| {r.image} | {r.camera_height_m:.2f} / {r.camera_pitch_deg:.1f} | {r.num_people} | "
+        f"{r.num_in_violation} | {r.global_risk_per_m2:.4f} |"
+        for r in reports
+    ]
+    text = "\n".join(
+        [
+            "# sdca analyze",
+            "",
+            f"{len(reports)} images, BEV-Net {Path(args.checkpoint).name}, camera pose {pose}, "
+            f"safe distance {args.safe_distance:g} m.",
+            "",
+            summary.markdown(),
+            "",
+            "| image | camera h (m) / pitch (°) | people | closer than d0 to someone | global risk (1/m²) |",
+            "|---|---|---:|---:|---:|",
+            *rows,
+            "",
+        ]
+    )
+    A.write_text(out / "report.md", text)
+    if not args.quiet:
+        print(text)
+        print(f"wrote {out}/report.md, summary.json, images.json, people.csv and {len(pictures)} pictures")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "analyze",
+        help="assess social distancing in camera images with a trained BEV-Net",
+        description="Predict the camera pose and the BEV map of people in each image, then report people in "
+        "metres, pairs closer than the safe distance, local/global risk and compliance, with pictures.",
+    )
+    p.add_argument("images", nargs="+", help="image files (PNG, JPEG, ...)")
+    p.add_argument("--checkpoint", required=True, help="a BEV-Net checkpoint written by sdca train")
+    p.add_argument("--out", default="sdca-analysis", help="output folder (default ./sdca-analysis)")
+    p.add_argument(
+        "--size",
+        type=int,
+        nargs=2,
+        default=(384, 512),
+        metavar=("H", "W"),
+        help="image size the model runs at (default 384 512; multiples of 8)",
+    )
+    p.add_argument(
+        "--fov",
+        type=float,
+        nargs=2,
+        default=(57.7, 44.6),
+        metavar=("H_DEG", "V_DEG"),
+        help="camera field of view, horizontal and vertical (default CityUHK-X's 57.7 44.6)",
+    )
+    p.add_argument("--height", type=float, help="known camera height in metres (with --pitch)")
+    p.add_argument(
+        "--pitch", type=float, help="known camera pitch below the horizon in degrees (with --height)"
+    )
+    p.add_argument("--safe-distance", type=float, default=1.5, help="metres (default 1.5)")
+    p.add_argument("--risk-threshold", type=float, default=1.8, help="risk-mask threshold (default 1.8)")
+    p.add_argument("--pictures", type=int, default=20, help="pictures to draw (default 20)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_run)
