@@ -48,6 +48,7 @@ __all__ = [
     "SyncBatchNorm2d",
     "all_gather_objects",
     "all_reduce_mean",
+    "any_rank",
     "barrier",
     "broadcast_object",
     "convert_sync_batchnorm",
@@ -127,6 +128,17 @@ def all_reduce_mean(values: Mapping[str, float], env: DistEnv) -> dict[str, floa
     dist.all_reduce(t)
     t /= env.world_size
     return dict(zip(keys, t.cpu().tolist(), strict=True))
+
+
+def any_rank(flag: bool, env: DistEnv) -> bool:
+    """True on every rank when ``flag`` is True on at least one (e.g. a wall-time budget, whose clock
+    each rank reads on its own: the ranks must stop at the same step or the next collective hangs)."""
+    if not env.distributed:
+        return bool(flag)
+    dev = env.device if env.backend == "nccl" else torch.device("cpu")
+    t = torch.tensor([1.0 if flag else 0.0], device=dev)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item() > 0)
 
 
 def all_gather_objects(obj: object, env: DistEnv) -> list[object]:

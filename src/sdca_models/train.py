@@ -690,9 +690,9 @@ class Trainer:
                     )
                 bar.update(1)
                 bar.set_postfix(loss=f"{values['loss']:.4g}", bev=f"{values['bev']:.3g}")
-                stop = bool(cfg.runtime.max_steps and st["step"] >= cfg.runtime.max_steps) or bool(
-                    budget_s and wall() >= budget_s
-                )
+                stop = bool(cfg.runtime.max_steps and st["step"] >= cfg.runtime.max_steps)
+                if budget_s:
+                    stop = D.any_rank(stop or wall() >= budget_s, env)
                 end_of_epoch = st["step_in_epoch"] >= self.steps_per_epoch
                 if stop:
                     status = "stopped"

@@ -307,6 +307,17 @@ class TestBudgetsAndErrors:
         assert s["status"] == "stopped" and s["step"] == 1
         assert load_checkpoint(tmp_path / "t" / "last.pt")["progress"]["step"] == 1
 
+    def test_cpu_ignores_amp_and_runs_channels_last(self, tiny_data, tmp_path):
+        d = tiny_config(tiny_data, tmp_path / "amp")
+        d["runtime"].update(amp="bf16", channels_last=True, max_steps=2)
+        with pytest.warns(UserWarning, match="CPU training stays float32"):
+            trainer = Trainer(config_from_dict(d))
+        s = trainer.fit()
+        assert s["status"] == "stopped" and s["step"] == 2
+        w = trainer.model.head.encoder.features[0].weight
+        assert w.dtype == torch.float32 and w.is_contiguous(memory_format=torch.channels_last)
+        assert load_checkpoint(tmp_path / "amp" / "last.pt")["scaler"] == {}
+
     def test_non_finite_loss_raises(self, tiny_data, tmp_path, monkeypatch):
         import sdca_models.train as tr
 
