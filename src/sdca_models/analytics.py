@@ -34,6 +34,8 @@ from torch import Tensor
 
 import sdca_geom as g
 
+from .viz import _plt, _save
+
 __all__ = [
     "ImageReport",
     "Person",
@@ -363,25 +365,6 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
 # --------------------------------------------------------------------------------------------------
 # Pictures
 # --------------------------------------------------------------------------------------------------
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: str | os.PathLike) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
-    _plt().close(fig)
-    return path
 
 
 def save_analysis_picture(
