@@ -14,8 +14,9 @@
 #   THREADS        torch threads (default 2)
 #   README         file to append the result to (default benchmarks/README.md; "" = none)
 #   LABEL          heading of the appended section
-#   SMOKE=1        a few-minute check of the whole pipeline: 3 training minutes, short stages, 3 curve
-#                  points; appends nothing unless README is set explicitly
+#   SMOKE=1        a check of the whole pipeline in about 10 minutes: a small data set (8 scenes x 15
+#                  images), 3 training minutes with short stages, 3 curve points; appends nothing unless
+#                  README is set explicitly
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CONFIG=${1:-configs/acceptance-small.toml}
@@ -26,11 +27,14 @@ USER_TRAIN_MINUTES=${TRAIN_MINUTES:-}
 eval "$(python benchmarks/acceptance.py settings "$CONFIG")"   # DATA TRAIN_MINUTES BASELINES CURVE_POINTS PICTURES SPLIT
 TRAIN_MINUTES=${USER_TRAIN_MINUTES:-$TRAIN_MINUTES}
 EXTRA=()
+DATA_SET=()
 if [[ "$SMOKE" == 1 ]]; then
   TRAIN_MINUTES=${USER_TRAIN_MINUTES:-3}
   CURVE_POINTS=3
   PICTURES=1
-  EXTRA=(--set stages.0.epochs=2 --set stages.1.epochs=1 --set checkpoint.snapshot_every_epochs=1)
+  DATA="${DATA}-smoke"
+  DATA_SET=(--set data.root="\"$DATA\"" --set synth.num_scenes=8 --set synth.images_per_scene=15)
+  EXTRA=(--set stages.0.epochs=3 --set stages.1.epochs=1 --set checkpoint.snapshot_every_epochs=1)
   README=${README-}
   LABEL=${LABEL:-"Acceptance pipeline smoke run (${TRAIN_MINUTES} min)"}
 else
@@ -46,12 +50,12 @@ export OMP_NUM_THREADS=$THREADS
 log() { echo "[$(date +%H:%M:%S)] $*"; }
 
 log "1/5 data: $DATA"
-timeout 20m python benchmarks/acceptance.py data "$CONFIG"
+timeout 20m python benchmarks/acceptance.py data "$CONFIG" "${DATA_SET[@]}"
 
 log "2/5 training bevnet-small for at most $TRAIN_MINUTES min ($THREADS threads)"
 T0=$(date +%s)
 timeout $((TRAIN_MINUTES + 15))m sdca train "$CONFIG" --out "$OUT/train" --max-minutes "$TRAIN_MINUTES" \
-  --set runtime.num_threads="$THREADS" --set runtime.device='"cpu"' "${EXTRA[@]}" --quiet \
+  --set runtime.num_threads="$THREADS" --set runtime.device='"cpu"' "${DATA_SET[@]}" "${EXTRA[@]}" --quiet \
   | tee "$OUT/train-summary.json"
 log "training took $(( $(date +%s) - T0 )) s (wall, including the start)"
 
@@ -68,9 +72,13 @@ ev() {  # ev NAME CHECKPOINT [options]
   timeout 15m sdca evaluate "$ck" --data "$DATA" --split "$SPLIT" --out "$OUT/eval/$name" --quiet "$@" | sed -n 3p
 }
 BEST=$OUT/train/best.pt
-[[ -f "$BEST" ]] || BEST=$OUT/train/last.pt
-ev bevnet-best "$BEST" --pictures "$PICTURES"
-ev bevnet-last "$OUT/train/last.pt"
+if [[ -f "$BEST" ]]; then
+  ev bevnet-best "$BEST" --pictures "$PICTURES"
+else
+  echo "  (no best.pt: the BEV branch was never validated; using last.pt)"
+  BEST=$OUT/train/last.pt
+fi
+ev bevnet-last "$OUT/train/last.pt" --pictures "$PICTURES"
 ev bevnet-best-tf "$BEST" --teacher-forcing
 ev ivnet-head "$BEST" --baseline ivnet-head
 ev ivnet-feet "$BEST" --baseline ivnet-feet

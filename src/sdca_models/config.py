@@ -116,7 +116,7 @@ class DataConfig:
         val_batch_size: batch size of validation (per rank).
         num_workers: DataLoader worker processes (0 = load in the training process).
         drop_last: drop the last incomplete training batch of an epoch (BatchNorm needs > 1 image).
-        val_max_images: validate on the first ``n`` validation images only (0 = all).
+        val_max_images: validate on ``n`` validation images only, evenly spaced over the part (0 = all).
         cache_in_memory: keep every decoded item in memory after its first read (small data sets,
             ``num_workers = 0``).
     """

@@ -155,7 +155,9 @@ def build_datasets(cfg: TrainConfig) -> tuple[FlipDataset, Dataset]:
         d.root, split=d.val_split, protocol=d.protocol, split_file=split_file, hflip=0.0
     )
     if d.val_max_images and d.val_max_images < len(val):
-        val = torch.utils.data.Subset(val, range(d.val_max_images))
+        # Evenly spaced over the (scene-sorted) part, not its first images: those are the first scenes.
+        n, k = len(val), d.val_max_images
+        val = torch.utils.data.Subset(val, [i * n // k for i in range(k)])
     if cfg.data.cache_in_memory:
         train, val = InMemoryDataset(train), InMemoryDataset(val)
     return FlipDataset(train), val
