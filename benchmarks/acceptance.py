@@ -8,6 +8,8 @@ Subcommands:
   already holds scene files (:func:`sdca_models.train.ensure_data`).
 * ``curve-points OUT N`` — pick up to ``N`` snapshot checkpoints of ``OUT/train`` spread evenly over the
   training time (always including the last one) and print their paths.
+* ``average OUT N`` — write ``OUT/train/swa.pt``, the mean weights of the last ``N`` snapshots
+  (:func:`sdca_models.checkpoint.average_weights`), and print its path (nothing when there are none).
 * ``report OUT [--readme FILE] [--label TEXT]`` — read every ``OUT/eval/*/metrics.json``, write
   ``OUT/acceptance.md`` (comparison table, verdict, metric-versus-time curve data) and
   ``OUT/curve.png``, and append the result to ``FILE`` (e.g. ``benchmarks/README.md``).
@@ -28,6 +30,9 @@ NAMES = {
     "bevnet-best": "BEV-Net (`bevnet-small`, best on val)",
     "bevnet-last": "BEV-Net (`bevnet-small`, end of budget)",
     "bevnet-best-tf": "BEV-Net best, GT pose for the warp (diagnostic)",
+    "bevnet-swa": "BEV-Net, mean weights of the last 5 snapshots (diagnostic)",
+    "bevnet-best-ext": "BEV-Net best on val, run resumed past the budget",
+    "bevnet-last-ext": "BEV-Net at the end of the resumed run",
     "ivnet-head": "IV-Net (Head): own head map + predicted pose",
     "ivnet-feet": "IV-Net (Feet): own feet map + predicted pose",
     "cc-oracle": "**CC oracle** (GT head map + GT pose, paper)",
@@ -98,6 +103,18 @@ def cmd_curve_points(args) -> int:
     return 0
 
 
+def cmd_average(args) -> int:
+    from sdca_models.checkpoint import atomic_save, average_weights
+
+    run = Path(args.out) / "train"
+    snaps = sorted(run.glob("epoch_*.pt"))[-max(1, int(args.n)) :]
+    if not snaps:
+        return 0
+    dest = atomic_save(average_weights(snaps), run / "swa.pt")
+    print(dest)
+    return 0
+
+
 def _load_evals(out: Path) -> dict[str, dict]:
     evals = {}
     for m in sorted((out / "eval").glob("*/metrics.json")):
@@ -139,7 +156,7 @@ def cmd_report(args) -> int:
     oracle = evals["cc-oracle"]["metrics"]
     model_key = "bevnet-best" if "bevnet-best" in evals else "bevnet-last"
     verdict_lines = []
-    for key in ("bevnet-best", "bevnet-last"):
+    for key in ("bevnet-best", "bevnet-last", "bevnet-swa", "bevnet-best-ext", "bevnet-last-ext"):
         if key not in evals:
             continue
         m = evals[key]["metrics"]
@@ -166,15 +183,17 @@ def cmd_report(args) -> int:
                 "risk_iou": e["metrics"]["risk_iou"],
             }
         )
-    if "bevnet-last" in evals:  # the end of the budget closes the curve
-        prog = evals["bevnet-last"].get("checkpoint_progress") or {}
+    for key in ("bevnet-last", "bevnet-last-ext"):  # the end of the budget (and of a resumed run)
+        if key not in evals:
+            continue
+        prog = evals[key].get("checkpoint_progress") or {}
         if all(p["epoch"] != prog.get("epoch") for p in curve):
             curve.append(
                 {
                     "minutes": prog.get("wall_time_s", 0.0) / 60,
                     "epoch": prog.get("epoch"),
-                    "chamfer": evals["bevnet-last"]["metrics"]["chamfer"],
-                    "risk_iou": evals["bevnet-last"]["metrics"]["risk_iou"],
+                    "chamfer": evals[key]["metrics"]["chamfer"],
+                    "risk_iou": evals[key]["metrics"]["risk_iou"],
                 }
             )
     curve.sort(key=lambda p: p["minutes"])
@@ -251,6 +270,10 @@ def main(argv=None) -> int:
     s.add_argument("out")
     s.add_argument("n", type=int)
     s.set_defaults(func=cmd_curve_points)
+    s = sub.add_parser("average")
+    s.add_argument("out")
+    s.add_argument("n", type=int)
+    s.set_defaults(func=cmd_average)
     s = sub.add_parser("report")
     s.add_argument("out")
     s.add_argument("--readme", default=None)

@@ -82,6 +82,8 @@ ev bevnet-last "$OUT/train/last.pt" --pictures "$PICTURES"
 ev bevnet-best-tf "$BEST" --teacher-forcing
 ev ivnet-head "$BEST" --baseline ivnet-head
 ev ivnet-feet "$BEST" --baseline ivnet-feet
+SWA=$(python benchmarks/acceptance.py average "$OUT" 5)  # mean weights of the last 5 snapshots
+if [[ -n "$SWA" ]]; then ev bevnet-swa "$SWA"; fi
 
 log "5/5 metric versus training time ($CURVE_POINTS snapshots) and report"
 for ck in $(python benchmarks/acceptance.py curve-points "$OUT" "$CURVE_POINTS"); do

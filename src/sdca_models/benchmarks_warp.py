@@ -347,7 +347,9 @@ def table(results: dict) -> str:
         f"{results['load_after'][0]:.1f} after{' (--quick)' if results['quick'] else ''}.",
         "",
     ]
-    if max(results["load_before"][0], results["load_after"][0]) > 0.5 * (mi["cores"] or 1):
+    # The run itself adds about `threads` to the 1-minute load average it ends with.
+    spare = 0.5 * (mi["cores"] or 1)
+    if results["load_before"][0] > spare or results["load_after"][0] > (mi["threads"] or 1) + spare:
         lines += [
             "*Measured on a shared machine (other jobs were running): absolute times and the ratios are "
             "noisy; re-run on a quiet machine for reference numbers.*",

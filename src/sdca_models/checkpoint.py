@@ -22,7 +22,7 @@ import pickle
 import random
 import tempfile
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,7 @@ __all__ = [
     "FORMAT",
     "CheckpointError",
     "atomic_save",
+    "average_weights",
     "load_checkpoint",
     "rng_state",
     "set_rng_state",
@@ -133,6 +134,50 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     if missing:
         raise CheckpointError(f"{path}: {kind} checkpoint lacks key(s) {missing}")
     return dict(data)
+
+
+def average_weights(paths: Sequence[str | os.PathLike]) -> dict[str, Any]:
+    """A ``"weights"`` checkpoint whose model is the mean of the models of ``paths`` (weight averaging).
+
+    The average of the snapshots at the end of a training run (stochastic weight averaging without the
+    extra epochs, Izmailov et al. 2018) evens out the epoch-to-epoch noise of a learning rate that has not
+    decayed yet. Floating-point tensors, batch-norm running statistics included, are averaged in float64
+    and cast back; integer buffers (``num_batches_tracked``) and ``config``, ``model_config`` and
+    ``progress`` come from the last path, so order the paths by time. Every checkpoint must hold the same
+    model (same keys and shapes).
+
+    Raises:
+        CheckpointError: an unreadable checkpoint (see :func:`load_checkpoint`), no paths, or models
+            that differ in keys, shapes or dtypes; the message names the file.
+    """
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise CheckpointError("average_weights: paths is empty; expected one or more checkpoints")
+    checkpoints = [load_checkpoint(p) for p in paths]
+    last = checkpoints[-1]
+    ref = last["model"]
+    for path, c in zip(paths, checkpoints, strict=True):
+        m = c["model"]
+        if set(m) != set(ref):
+            diff = sorted(set(m) ^ set(ref))[:3]
+            raise CheckpointError(f"{path}: holds another model than {paths[-1]} (keys differ: {diff})")
+        for k, v in m.items():
+            if v.shape != ref[k].shape or v.dtype != ref[k].dtype:
+                raise CheckpointError(
+                    f"{path}: {k} is {tuple(v.shape)} {v.dtype}, {paths[-1]} has "
+                    f"{tuple(ref[k].shape)} {ref[k].dtype}"
+                )
+    model = {}
+    for k, v in ref.items():
+        if v.is_floating_point():
+            total = sum(c["model"][k].double() for c in checkpoints)
+            model[k] = (total / len(checkpoints)).to(v.dtype)
+        else:
+            model[k] = v.clone()
+    out = {k: last[k] for k in _REQUIRED["weights"]}
+    out.update(format=FORMAT, kind="weights", model=model)
+    out["averaged_from"] = [str(p) for p in paths]
+    return out
 
 
 # --------------------------------------------------------------------------------------------------

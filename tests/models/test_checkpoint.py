@@ -260,3 +260,49 @@ class TestResume:
         assert calls["n"] == 1 and (out / "last.pt").read_bytes() == good
         run(tiny_data, out, resume=True)
         assert_same_state(load_checkpoint(reference / "last.pt"), load_checkpoint(out / "last.pt"))
+
+
+# --------------------------------------------------------------------------------------------------
+# average_weights
+# --------------------------------------------------------------------------------------------------
+
+
+class TestAverageWeights:
+    def _write(self, tmp_path, name, w, steps, epoch):
+        c = _ckpt(0.0)
+        c["model"] = {"w": w, "bn.num_batches_tracked": torch.tensor(steps)}
+        c["progress"] = {"epoch": epoch}
+        return atomic_save(c, tmp_path / name)
+
+    def test_mean_of_floats_last_of_the_rest(self, tmp_path):
+        g = torch.Generator().manual_seed(0)
+        ws = [torch.randn(4, 3, generator=g) for _ in range(3)]
+        paths = [self._write(tmp_path, f"e{i}.pt", w, 10 * (i + 1), i + 1) for i, w in enumerate(ws)]
+        avg = ck.average_weights(paths)
+        expected = (ws[0].double() + ws[1].double() + ws[2].double()) / 3
+        torch.testing.assert_close(avg["model"]["w"], expected.float(), rtol=0, atol=1e-7)
+        assert avg["model"]["w"].dtype == torch.float32
+        assert int(avg["model"]["bn.num_batches_tracked"]) == 30
+        assert avg["progress"] == {"epoch": 3} and avg["kind"] == "weights"
+        # What it returns is a valid checkpoint once saved (the evaluation loads it like any other).
+        back = load_checkpoint(atomic_save(avg, tmp_path / "swa.pt"))
+        torch.testing.assert_close(back["model"]["w"], avg["model"]["w"], rtol=0, atol=0)
+        assert back["averaged_from"] == [str(p) for p in paths]
+
+    def test_one_checkpoint_is_itself(self, tmp_path):
+        w = torch.randn(5)
+        p = self._write(tmp_path, "a.pt", w, 1, 1)
+        assert torch.equal(ck.average_weights([p])["model"]["w"], w)
+
+    def test_mismatched_models_are_refused(self, tmp_path):
+        a = self._write(tmp_path, "a.pt", torch.zeros(3), 1, 1)
+        b = self._write(tmp_path, "b.pt", torch.zeros(4), 1, 2)
+        with pytest.raises(CheckpointError, match=r"a\.pt: w is \(3,\)"):
+            ck.average_weights([a, b])
+        c = _ckpt(0.0)
+        c["model"] = {"v": torch.zeros(3), "bn.num_batches_tracked": torch.tensor(1)}
+        c_path = atomic_save(c, tmp_path / "c.pt")
+        with pytest.raises(CheckpointError, match="keys differ"):
+            ck.average_weights([c_path, b])
+        with pytest.raises(CheckpointError, match="paths is empty"):
+            ck.average_weights([])
