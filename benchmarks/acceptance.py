@@ -107,7 +107,7 @@ def cmd_average(args) -> int:
     from sdca_models.checkpoint import atomic_save, average_weights
 
     run = Path(args.out) / "train"
-    snaps = sorted(run.glob("epoch_*.pt"))[-max(1, int(args.n)) :]
+    snaps = sorted(run.glob("epoch_*.pt"))[-max(1, args.n) :]
     if not snaps:
         return 0
     dest = atomic_save(average_weights(snaps), run / "swa.pt")
@@ -169,33 +169,20 @@ def cmd_report(args) -> int:
             f"{'**beats**' if beats_d else '**does not beat**'}; risk IoU {100 * m['risk_iou']:.2f} % vs "
             f"{100 * oracle['risk_iou']:.2f} % — {'**beats**' if beats_iou else '**does not beat**'}."
         )
-    # Metric versus training time.
-    curve = []
-    for key, e in evals.items():
-        if not key.startswith("curve-"):
-            continue
+    # Metric versus training time: the snapshots, closed by the end of the budget (and of a resumed run).
+    def point(e: dict) -> dict:
         prog = e.get("checkpoint_progress") or {}
-        curve.append(
-            {
-                "minutes": prog.get("wall_time_s", 0.0) / 60,
-                "epoch": prog.get("epoch"),
-                "chamfer": e["metrics"]["chamfer"],
-                "risk_iou": e["metrics"]["risk_iou"],
-            }
-        )
-    for key in ("bevnet-last", "bevnet-last-ext"):  # the end of the budget (and of a resumed run)
-        if key not in evals:
-            continue
-        prog = evals[key].get("checkpoint_progress") or {}
-        if all(p["epoch"] != prog.get("epoch") for p in curve):
-            curve.append(
-                {
-                    "minutes": prog.get("wall_time_s", 0.0) / 60,
-                    "epoch": prog.get("epoch"),
-                    "chamfer": evals[key]["metrics"]["chamfer"],
-                    "risk_iou": evals[key]["metrics"]["risk_iou"],
-                }
-            )
+        return {
+            "minutes": prog.get("wall_time_s", 0.0) / 60,
+            "epoch": prog.get("epoch"),
+            "chamfer": e["metrics"]["chamfer"],
+            "risk_iou": e["metrics"]["risk_iou"],
+        }
+
+    curve = [point(e) for key, e in evals.items() if key.startswith("curve-")]
+    for key in ("bevnet-last", "bevnet-last-ext"):
+        if key in evals and all(p["epoch"] != point(evals[key])["epoch"] for p in curve):
+            curve.append(point(evals[key]))
     curve.sort(key=lambda p: p["minutes"])
     crossing = next(
         (p for p in curve if p["chamfer"] < oracle["chamfer"] and p["risk_iou"] > oracle["risk_iou"]), None
