@@ -169,6 +169,7 @@ def cmd_report(args) -> int:
             f"{'**beats**' if beats_d else '**does not beat**'}; risk IoU {100 * m['risk_iou']:.2f} % vs "
             f"{100 * oracle['risk_iou']:.2f} % — {'**beats**' if beats_iou else '**does not beat**'}."
         )
+
     # Metric versus training time: the snapshots, closed by the end of the budget (and of a resumed run).
     def point(e: dict) -> dict:
         prog = e.get("checkpoint_progress") or {}

@@ -25,7 +25,10 @@ quantities ``W_B`` times smaller than the pixel grid. Results are views with cha
 from __future__ import annotations
 
 import math
+import os
+import threading
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 import torch.nn.functional as F
@@ -116,16 +119,63 @@ def _taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.dtype
     return (j0, j1), ((1 - frac) * (i0 == j0), frac * (i1 == j1))
 
 
+#: Transposes of at least this many bytes are split over worker threads (below it, the hand-off costs
+#: more than it saves).
+_PARALLEL_MIN_BYTES = 1 << 22
+
+_pool_lock = threading.Lock()
+_pools: dict[int, ThreadPoolExecutor] = {}
+
+
+def _forget_pools() -> None:
+    # A forked child (a DataLoader worker, a "fork" multiprocessing pool) inherits the executors but
+    # not their threads, so submitting to one would wait forever; and the lock may have been held.
+    global _pool_lock
+    _pool_lock = threading.Lock()
+    _pools.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pools)
+
+
+def _transpose_pool(workers: int) -> ThreadPoolExecutor:
+    """A pool of ``workers`` idle threads for the transposes, one per size, made on first use.
+
+    Pools are never shut down, so a caller on another thread can never meet a closed one.
+    """
+    with _pool_lock:
+        pool = _pools.get(workers)
+        if pool is None:
+            pool = _pools[workers] = ThreadPoolExecutor(workers, thread_name_prefix="sdca-warp")
+        return pool
+
+
 def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
     """``(B, R, K)`` from a contiguous ``(B, K, R)`` buffer ``x``, by B two-dimensional transposes.
 
     A 2-D transposed copy takes ATen's cache-blocked path, about 1.6x faster here than the generic
-    permuted copy of the 4-D tensor.
+    permuted copy of the 4-D tensor, but on one thread. With ``torch.get_num_threads() > 1`` and a
+    large input the B copies are shared by that many threads (ATen releases the GIL during a copy):
+    at the BEV-Net workload on 2 cores that saves 5-10 ms forward and ~25 ms forward+backward
+    (``docs/warp.md``).
     """
     src = x.reshape(B, K, R)
     out = torch.empty(B, R, K, dtype=x.dtype, device=x.device)
-    for b in range(B):
-        out[b].copy_(src[b].t())
+
+    def part(bs: range) -> None:
+        for b in bs:
+            out[b].copy_(src[b].t())
+
+    threads = min(torch.get_num_threads(), B)
+    if threads < 2 or x.numel() * x.element_size() < _PARALLEL_MIN_BYTES:
+        part(range(B))
+        return out
+    pool = _transpose_pool(threads - 1)
+    futures = [pool.submit(part, range(i, B, threads)) for i in range(1, threads)]
+    part(range(0, B, threads))
+    for f in futures:
+        f.result()
     return out
 
 

@@ -57,12 +57,16 @@ WORKLOADS = {
 PLANES = (*g.HEAD_PLANE_HEIGHTS, 0.0)
 OURS = "sdca bev_warp"
 FLOOR = "memory floor (alloc + fill)"
+OURS_CL = "sdca bev_warp, channels-last input"
 GS_CAT = "grid_sample, grids concatenated"
+GS_CL = "grid_sample, grids concatenated, channels-last input"
 GS_EXP = "grid_sample, input expanded"
 KORNIA = "kornia warp_perspective per plane"
 NAIVE = "naive per-plane gather loop"
 #: ``--quick`` compares with the best generic path and the floor only (the other baselines take seconds).
 QUICK_METHODS = (OURS, GS_CAT, FLOOR)
+#: Rows that take the features channels-last (NHWC in memory); the targets compare the NCHW rows.
+CHANNELS_LAST = (OURS_CL, GS_CL)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -171,6 +175,16 @@ def methods(p: dict) -> dict[str, dict[str, Callable[[], object]]]:
         "fwd": fwd(lambda *a: _gs_cat(p, *a), x0, p["grid"]),
         "fb": fb(lambda *a: _gs_cat(p, *a), x0, p["grid"]),
     }
+    # A channels-last backbone hands over NHWC features: bev_warp then skips its one transposed copy.
+    xcl = x0.contiguous(memory_format=torch.channels_last)
+    out[OURS_CL] = {
+        "fwd": fwd(lambda *a: _ours(p, *a), xcl, h, th),
+        "fb": fb(lambda *a: _ours(p, *a), xcl, h, th),
+    }
+    out[GS_CL] = {
+        "fwd": fwd(lambda *a: _gs_cat(p, *a), xcl, p["grid"]),
+        "fb": fb(lambda *a: _gs_cat(p, *a), xcl, p["grid"]),
+    }
     out[GS_EXP] = {
         "fwd": fwd(lambda *a: _gs_exp(p, *a), x0, p["grid"]),
         "fb": fb(lambda *a: _gs_exp(p, *a), x0, p["grid"]),
@@ -197,7 +211,7 @@ def check_agreement(p: dict, names: list[str] | None = None) -> dict[str, float]
         if name in (OURS, FLOOR):
             continue
         o = fns["fwd"]()
-        if name == GS_CAT:
+        if name in (GS_CAT, GS_CL):
             o = o.reshape(B, C, M, H, W).permute(0, 2, 1, 3, 4)
         elif name == GS_EXP:
             o = o.reshape(B, M, C, H, W)
@@ -229,7 +243,7 @@ def time_blocks(
             t0 = time.perf_counter()
             fn()
             numbers[name] = max(1, math.ceil(0.05 / max(time.perf_counter() - t0, 1e-6)))
-            timer = benchmark.Timer("fn()", globals={"fn": fn})
+            timer = benchmark.Timer("fn()", globals={"fn": fn}, num_threads=torch.get_num_threads())
             samples[name] += [timer.timeit(numbers[name]).mean for _ in range(per_block)]
     return {
         k: {
@@ -331,7 +345,20 @@ def machine_info() -> dict:
         "threads": torch.get_num_threads(),
         "capability": torch.backends.cpu.get_cpu_capability(),
         "python": platform.python_version(),
+        "allocator": allocator_info(),
     }
+
+
+def allocator_info() -> str:
+    """How large CPU allocations get their pages: it moves every forward time here (docs/warp.md)."""
+    names = ("GLIBC_TUNABLES", "THP_MEM_ALLOC_ENABLE", "LD_PRELOAD")
+    knobs = [f"{k}={os.environ[k]}" for k in names if os.environ.get(k)]
+    try:
+        with open("/sys/kernel/mm/transparent_hugepage/enabled") as fh:
+            mode = fh.read().split("[", 1)[1].split("]", 1)[0]
+    except (OSError, IndexError):
+        mode = "unknown"
+    return (", ".join(knobs) if knobs else "default allocator") + f"; THP mode {mode}"
 
 
 # --------------------------------------------------------------------------------------------------
@@ -343,7 +370,8 @@ def table(results: dict) -> str:
     mi = results["machine"]
     lines = [
         f"Machine: {mi['cpu']}, {mi['cores']} cores, torch {mi['torch']} ({mi['capability']}), "
-        f"{mi['threads']} threads; load average {results['load_before'][0]:.1f} before, "
+        f"{mi['threads']} threads, {mi.get('allocator', 'allocator not recorded')}; "
+        f"load average {results['load_before'][0]:.1f} before, "
         f"{results['load_after'][0]:.1f} after{' (--quick)' if results['quick'] else ''}.",
         "",
     ]
@@ -394,18 +422,28 @@ def table(results: dict) -> str:
 
 
 def targets(r: dict) -> str:
-    """Issue 3's targets at the BEV-Net workload, evaluated on this run."""
+    """Issue 3's targets at the BEV-Net workload, evaluated on this run (NCHW features)."""
     of, ob = r["fwd"][OURS]["median_s"], r["fwd_bwd"][OURS]["median_s"]
     best_f = min(r["fwd"][k]["median_s"] for k in (GS_CAT, GS_EXP) if k in r["fwd"])
     best_b = min(r["fwd_bwd"][k]["median_s"] for k in (GS_CAT, GS_EXP) if k in r["fwd_bwd"])
     floor = r["fwd"][FLOOR]["median_s"]
     verdict = lambda ok: "met" if ok else "**not met**"
-    return (
-        f"Targets (issue 3, BEV-Net workload, this run): forward ≥ 2.5× faster than the best grid_sample "
-        f"path — {best_f / of:.2f}× ({verdict(best_f / of >= 2.5)}); forward+backward ≥ 3× — "
-        f"{best_b / ob:.2f}× ({verdict(best_b / ob >= 3)}); forward within 2× of the memory floor — "
-        f"{of / floor:.2f}× ({verdict(of / floor <= 2)})."
+    text = (
+        f"Targets (issue 3, BEV-Net workload, NCHW features, this run): forward ≥ 2.5× faster than the "
+        f"best grid_sample path — {best_f / of:.2f}× ({verdict(best_f / of >= 2.5)}); forward+backward "
+        f"≥ 3× — {best_b / ob:.2f}× ({verdict(best_b / ob >= 3)}); forward within 2× of the memory floor "
+        f"— {of / floor:.2f}× ({verdict(of / floor <= 2)}). The floor bounds every method: no warp that "
+        f"allocates its output can be more than {best_f / floor:.2f}× faster than grid_sample here."
     )
+    if OURS_CL in r["fwd"] and GS_CL in r["fwd"]:
+        cf, cb = r["fwd"][OURS_CL]["median_s"], r["fwd_bwd"][OURS_CL]["median_s"]
+        gf = min(best_f, r["fwd"][GS_CL]["median_s"])
+        gb = min(best_b, r["fwd_bwd"][GS_CL]["median_s"])
+        text += (
+            f" With channels-last features, against the best grid_sample path of either layout: forward "
+            f"{gf / cf:.2f}×, forward+backward {gb / cb:.2f}×."
+        )
+    return text
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -480,6 +518,8 @@ def default_out_dir() -> Path:
 
 
 def main_from_args(args: argparse.Namespace, command: str) -> int:
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
     results = run(quick=args.quick, workloads=args.workloads, progress=sys.stderr.isatty())
     text = table(results)
     print(text)

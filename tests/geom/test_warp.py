@@ -84,6 +84,12 @@ def _cam(B=3, seed=0, dtype=f64, scale=1 / 8):
 # ------------------------------------------------------------------------------------------------
 
 
+def _child_transpose(x):
+    torch.set_num_threads(2)
+    W_._PARALLEL_MIN_BYTES = 1
+    return W_._transpose_rows(x, 4, 80, 6)
+
+
 class TestBevWarp:
     def test_smoke_shapes_and_layout(self):
         f = torch.randn(2, 5, 12, 16)
@@ -297,6 +303,52 @@ class TestBevWarp:
         cl = g.bev_warp(f.contiguous(memory_format=torch.channels_last), **cam, plane_heights=(0.0, 1.6))
         sliced = g.bev_warp(torch.randn(2, 12, 12, 16)[:, ::2] * 0 + f, **cam, plane_heights=(0.0, 1.6))
         assert torch.equal(base, cl) and torch.equal(base, sliced)
+
+    def test_threaded_transpose_is_exact_in_value_and_gradient(self, monkeypatch):
+        # Inputs of at least _PARALLEL_MIN_BYTES are transposed by several threads; lower the bar so
+        # that a small problem takes that path, odd B so the threads get unequal shares.
+        f = torch.randn(5, 8, 12, 16, dtype=f64)
+        cam = _cam(5, scale=1 / 32)
+        planes = (0.0, 1.2, 1.7)
+        c = (cam["height"], cam["pitch"], cam["fu"], cam["fv"], 8.0, 6.0)
+        expect = reference_bev_warp(f, *c, planes, (12, 16))
+        gout = torch.randn_like(expect)
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(3)
+            monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1)
+            x = f.clone().requires_grad_()
+            out = g.bev_warp(x, *c, plane_heights=planes)
+            (out * gout).sum().backward()
+            # the same through the one-thread path
+            monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1 << 62)
+            x1 = f.clone().requires_grad_()
+            (g.bev_warp(x1, *c, plane_heights=planes) * gout).sum().backward()
+        finally:
+            torch.set_num_threads(threads)
+        torch.testing.assert_close(out, expect, atol=1e-10, rtol=0)
+        assert torch.equal(x.grad, x1.grad)
+        rows = W_._transpose_rows(f.contiguous(), 5, 12 * 16, 8)
+        assert torch.equal(rows, f.permute(0, 2, 3, 1).reshape(5, 12 * 16, 8))
+
+    @pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
+    def test_threaded_transpose_after_fork(self, monkeypatch):
+        # A forked child inherits the parent's pool object without its threads: it must make its own
+        # rather than wait forever on the inherited one.
+        import multiprocessing as mp
+
+        monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(2)
+        try:
+            x = torch.randn(4, 6, 8, 10)
+            W_._transpose_rows(x, 4, 80, 6)  # the parent's pool exists now
+            ctx = mp.get_context("fork")
+            with ctx.Pool(1) as pool:
+                got = pool.apply_async(_child_transpose, (x,)).get(timeout=60)
+        finally:
+            torch.set_num_threads(threads)
+        assert torch.equal(got, x.permute(0, 2, 3, 1).reshape(4, 80, 6))
 
     def test_half_precision_features(self):
         f = torch.randn(1, 4, 12, 16)

@@ -14,6 +14,9 @@ def add_warp_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out-dir", type=Path, default=None, help="folder of README.md and results/")
     ap.add_argument("--write", action="store_true", help="write README/JSON/PNG even with --quick")
     ap.add_argument("--no-write", action="store_true", help="print the table only")
+    ap.add_argument(
+        "--threads", type=int, default=None, help="torch threads (default: torch's default, one per core)"
+    )
 
 
 def _run_warp(args: argparse.Namespace) -> int:

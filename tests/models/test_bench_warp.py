@@ -1,0 +1,63 @@
+"""Tests of the warp benchmark's machinery (sdca_models.benchmarks_warp): what it times and reports."""
+
+from __future__ import annotations
+
+import torch
+
+from sdca_models import benchmarks_warp as bw
+
+
+def test_timing_runs_at_torchs_thread_count():
+    # torch.utils.benchmark.Timer defaults to ONE thread; the issue asks for torch's default threads.
+    seen = []
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        bw.time_blocks({"probe": lambda: seen.append(torch.get_num_threads())}, 1, 1, lambda _: None)
+    finally:
+        torch.set_num_threads(threads)
+    assert seen and set(seen) == {2}
+
+
+def test_every_method_computes_the_same_warp():
+    # Independent implementations (grid_sample in both layouts, Kornia, a naive gather) agree with
+    # bev_warp on a small problem; Kornia differs only behind the camera, where it has no depth test.
+    p = bw.make_problem(B=2, C=4, H=12, W=16)
+    diffs = bw.check_agreement(p)
+    assert set(diffs) == {bw.OURS_CL, bw.GS_CAT, bw.GS_CL, bw.GS_EXP, bw.KORNIA, bw.NAIVE}
+    for name, d in diffs.items():
+        if name != bw.KORNIA:
+            assert d < 2e-4, (name, d)
+    ms = bw.methods(p)
+    out = ms[bw.OURS]["fwd"]()
+    assert out.shape == (2, p["M"], 4, 12, 16)
+    assert torch.equal(ms[bw.OURS_CL]["fwd"](), out)
+    for name in (bw.OURS, bw.OURS_CL, bw.GS_CAT):
+        ms[name]["fb"]()  # forward+backward runs
+
+
+def _fake(times_ms: dict[str, tuple[float, float | None]]) -> dict:
+    sec = lambda t: {"median_s": t / 1e3, "min_s": t / 1e3, "max_s": t / 1e3, "n": 1, "number": 1}
+    return {
+        "fwd": {k: sec(f) for k, (f, _) in times_ms.items()},
+        "fwd_bwd": {k: sec(b) for k, (_, b) in times_ms.items() if b is not None},
+    }
+
+
+def test_targets_verdicts_follow_the_ratios():
+    r = _fake(
+        {
+            bw.OURS: (100.0, 300.0),
+            bw.GS_CAT: (240.0, 1000.0),
+            bw.GS_EXP: (400.0, 1200.0),
+            bw.FLOOR: (60.0, None),
+            bw.OURS_CL: (80.0, 280.0),
+            bw.GS_CL: (200.0, 1100.0),
+        }
+    )
+    text = bw.targets(r)
+    assert "2.40× (**not met**)" in text  # 240 / 100 against 2.5
+    assert "3.33× (met)" in text  # 1000 / 300 against 3
+    assert "1.67× (met)" in text  # 100 / 60 within 2
+    assert "4.00×" in text  # the floor's bound: 240 / 60
+    assert "forward 2.50×" in text and "forward+backward 3.57×" in text  # 200 / 80, 1000 / 280
