@@ -103,13 +103,29 @@ def camera_tensors(
     return out, batch
 
 
+def _stacked(tensors: dict[str, Tensor]) -> Tensor | None:
+    """The tensors stacked into one when they share a shape, dtype and device (one check, one sync)."""
+    ts = list(tensors.values())
+    if len(ts) < 2 or any(t.shape != ts[0].shape or t.dtype != ts[0].dtype for t in ts):
+        return None
+    if any(t.device != ts[0].device for t in ts):
+        return None
+    return torch.stack([t.detach() for t in ts])
+
+
 def check_finite(**tensors: Tensor) -> None:
+    both = _stacked(tensors)
+    if both is not None and bool(torch.isfinite(both).all()):
+        return
     for name, t in tensors.items():
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"{name} must be finite, got {t.detach().cpu().tolist()}")
 
 
 def check_positive(**tensors: Tensor) -> None:
+    both = _stacked(tensors)
+    if both is not None and bool((both > 0).all()):
+        return
     for name, t in tensors.items():
         if not bool((t > 0).all()):
             raise ValueError(f"{name} must be > 0, got {t.detach().cpu().tolist()}")
