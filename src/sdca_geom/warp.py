@@ -160,7 +160,7 @@ def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
     at the BEV-Net workload on 2 cores that saves 5-10 ms forward and ~25 ms forward+backward
     (``docs/warp.md``).
     """
-    src = x.reshape(B, K, R)
+    src = x.detach().reshape(B, K, R)  # never recorded by autograd, whichever thread copies
     out = torch.empty(B, R, K, dtype=x.dtype, device=x.device)
 
     def part(bs: range) -> None:
@@ -171,8 +171,16 @@ def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
     if threads < 2 or x.numel() * x.element_size() < _PARALLEL_MIN_BYTES:
         part(range(B))
         return out
+    # Grad and inference modes are thread-local: the workers copy in the caller's inference mode (an
+    # inference tensor may only be written inside it) and with autograd off.
+    inference = torch.is_inference_mode_enabled()
+
+    def worker(bs: range) -> None:
+        with torch.inference_mode(inference), torch.no_grad():
+            part(bs)
+
     pool = _transpose_pool(threads - 1)
-    futures = [pool.submit(part, range(i, B, threads)) for i in range(1, threads)]
+    futures = [pool.submit(worker, range(i, B, threads)) for i in range(1, threads)]
     part(range(0, B, threads))
     for f in futures:
         f.result()

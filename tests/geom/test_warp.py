@@ -331,6 +331,39 @@ class TestBevWarp:
         rows = W_._transpose_rows(f.contiguous(), 5, 12 * 16, 8)
         assert torch.equal(rows, f.permute(0, 2, 3, 1).reshape(5, 12 * 16, 8))
 
+    def test_threaded_transpose_from_concurrent_callers(self, monkeypatch):
+        # Several caller threads share the one pool: every result must be complete and its own.
+        from concurrent.futures import ThreadPoolExecutor
+
+        monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(2)
+        try:
+            xs = [torch.randn(3, 5, 6, 7) + i for i in range(12)]
+            with ThreadPoolExecutor(4) as callers:
+                outs = list(callers.map(lambda x: W_._transpose_rows(x, 3, 42, 5), xs))
+        finally:
+            torch.set_num_threads(threads)
+        for x, o in zip(xs, outs, strict=True):
+            assert torch.equal(o, x.permute(0, 2, 3, 1).reshape(3, 42, 5))
+
+    def test_threaded_transpose_in_inference_mode(self, monkeypatch):
+        # Worker threads do not inherit inference mode; writing an inference tensor outside it raises.
+        monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(2)
+        try:
+            f = torch.randn(4, 6, 12, 16)
+            cam = _cam(4, dtype=torch.float32, scale=1 / 32)
+            with torch.inference_mode():
+                outs = [g.bev_warp(f, **cam, plane_heights=(0.0, 1.5)) for _ in range(5)]
+            expect = g.bev_warp(
+                f.contiguous(memory_format=torch.channels_last), **cam, plane_heights=(0.0, 1.5)
+            )
+        finally:
+            torch.set_num_threads(threads)
+        assert all(torch.equal(o, expect) for o in outs)
+
     @pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
     def test_threaded_transpose_after_fork(self, monkeypatch):
         # A forked child inherits the parent's pool object without its threads: it must make its own
