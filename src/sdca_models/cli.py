@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 from collections.abc import Sequence
 
@@ -36,22 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def prefer_huge_pages() -> bool:
-    """Ask PyTorch to back large CPU tensors with transparent huge pages, for this process only.
-
-    PyTorch reads ``THP_MEM_ALLOC_ENABLE`` once, when it first allocates, so this only works before
-    ``import torch`` (the commands import it lazily). With 4 KiB pages a fresh 432 MiB BEV feature
-    tensor costs ~110 000 page faults; with 2 MiB pages the BEV warp's forward is 1.8x faster and its
-    output allocation 2x cheaper (``benchmarks/README.md``). A value the user set, e.g. ``0``, is kept.
-    Returns whether the setting is on for this process.
-    """
-    if sys.platform.startswith("linux") and "torch" not in sys.modules:
-        os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
-    return os.environ.get("THP_MEM_ALLOC_ENABLE") == "1"
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    prefer_huge_pages()
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:
