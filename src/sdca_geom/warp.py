@@ -157,7 +157,7 @@ def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
     A 2-D transposed copy takes ATen's cache-blocked path, about 1.6x faster here than the generic
     permuted copy of the 4-D tensor, but on one thread. With ``torch.get_num_threads() > 1`` and a
     large input the B copies are shared by that many threads (ATen releases the GIL during a copy):
-    at the BEV-Net workload on 2 cores that saves 5-10 ms forward and ~25 ms forward+backward
+    at the BEV-Net workload on 2 cores that saves 4-8 ms forward and 20-33 ms forward+backward
     (``docs/warp.md``).
     """
     src = x.detach().reshape(B, K, R)  # never recorded by autograd, whichever thread copies
