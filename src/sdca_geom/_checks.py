@@ -106,9 +106,10 @@ def camera_tensors(
 def _stacked(tensors: dict[str, Tensor]) -> Tensor | None:
     """The tensors stacked into one when they share a shape, dtype and device (one check, one sync)."""
     ts = list(tensors.values())
-    if len(ts) < 2 or any(t.shape != ts[0].shape or t.dtype != ts[0].dtype for t in ts):
-        return None
-    if any(t.device != ts[0].device for t in ts):
+    first = ts[0] if ts else None
+    if len(ts) < 2 or any(
+        (t.shape, t.dtype, t.device) != (first.shape, first.dtype, first.device) for t in ts
+    ):
         return None
     return torch.stack([t.detach() for t in ts])
 

@@ -65,8 +65,6 @@ KORNIA = "kornia warp_perspective per plane"
 NAIVE = "naive per-plane gather loop"
 #: ``--quick`` compares with the best generic path and the floor only (the other baselines take seconds).
 QUICK_METHODS = (OURS, GS_CAT, FLOOR)
-#: Rows that take the features channels-last (NHWC in memory); the targets compare the NCHW rows.
-CHANNELS_LAST = (OURS_CL, GS_CL)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -169,34 +167,20 @@ def methods(p: dict) -> dict[str, dict[str, Callable[[], object]]]:
 
         return step
 
+    def both(impl: Callable[..., torch.Tensor], *args: torch.Tensor) -> dict[str, Callable[[], object]]:
+        run = lambda *a: impl(p, *a)
+        return {"fwd": fwd(run, *args), "fb": fb(run, *args)}
+
     h, th = cam.height, cam.pitch
-    out[OURS] = {"fwd": fwd(lambda *a: _ours(p, *a), x0, h, th), "fb": fb(lambda *a: _ours(p, *a), x0, h, th)}
-    out[GS_CAT] = {
-        "fwd": fwd(lambda *a: _gs_cat(p, *a), x0, p["grid"]),
-        "fb": fb(lambda *a: _gs_cat(p, *a), x0, p["grid"]),
-    }
     # A channels-last backbone hands over NHWC features: bev_warp then skips its one transposed copy.
     xcl = x0.contiguous(memory_format=torch.channels_last)
-    out[OURS_CL] = {
-        "fwd": fwd(lambda *a: _ours(p, *a), xcl, h, th),
-        "fb": fb(lambda *a: _ours(p, *a), xcl, h, th),
-    }
-    out[GS_CL] = {
-        "fwd": fwd(lambda *a: _gs_cat(p, *a), xcl, p["grid"]),
-        "fb": fb(lambda *a: _gs_cat(p, *a), xcl, p["grid"]),
-    }
-    out[GS_EXP] = {
-        "fwd": fwd(lambda *a: _gs_exp(p, *a), x0, p["grid"]),
-        "fb": fb(lambda *a: _gs_exp(p, *a), x0, p["grid"]),
-    }
-    out[KORNIA] = {
-        "fwd": fwd(lambda *a: _kornia(p, *a), x0, Minv),
-        "fb": fb(lambda *a: _kornia(p, *a), x0, Minv),
-    }
-    out[NAIVE] = {
-        "fwd": fwd(lambda *a: _naive(p, *a), x0, p["pix"]),
-        "fb": fb(lambda *a: _naive(p, *a), x0, p["pix"]),
-    }
+    out[OURS] = both(_ours, x0, h, th)
+    out[GS_CAT] = both(_gs_cat, x0, p["grid"])
+    out[OURS_CL] = both(_ours, xcl, h, th)
+    out[GS_CL] = both(_gs_cat, xcl, p["grid"])
+    out[GS_EXP] = both(_gs_exp, x0, p["grid"])
+    out[KORNIA] = both(_kornia, x0, Minv)
+    out[NAIVE] = both(_naive, x0, p["pix"])
     out[FLOOR] = {"fwd": lambda: torch.empty(B, M, C, H, W).fill_(1.0)}
     return out
 
@@ -518,7 +502,7 @@ def default_out_dir() -> Path:
 
 
 def main_from_args(args: argparse.Namespace, command: str) -> int:
-    if getattr(args, "threads", None):
+    if args.threads:
         torch.set_num_threads(args.threads)
     results = run(quick=args.quick, workloads=args.workloads, progress=sys.stderr.isatty())
     text = table(results)

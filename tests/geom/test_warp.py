@@ -7,6 +7,7 @@ Kornia's ``warp_perspective`` and exact properties (bilinear interpolation repro
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -84,9 +85,21 @@ def _cam(B=3, seed=0, dtype=f64, scale=1 / 8):
 # ------------------------------------------------------------------------------------------------
 
 
+@contextlib.contextmanager
+def _threaded(monkeypatch, threads=2):
+    """torch at ``threads`` threads and every transpose on the threaded path, restored afterwards."""
+    monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _child_transpose(x):
+    # The forked child inherits the lowered _PARALLEL_MIN_BYTES; its thread count is set again.
     torch.set_num_threads(2)
-    W_._PARALLEL_MIN_BYTES = 1
     return W_._transpose_rows(x, 4, 80, 6)
 
 
@@ -313,10 +326,7 @@ class TestBevWarp:
         c = (cam["height"], cam["pitch"], cam["fu"], cam["fv"], 8.0, 6.0)
         expect = reference_bev_warp(f, *c, planes, (12, 16))
         gout = torch.randn_like(expect)
-        threads = torch.get_num_threads()
-        try:
-            torch.set_num_threads(3)
-            monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1)
+        with _threaded(monkeypatch, 3):
             x = f.clone().requires_grad_()
             out = g.bev_warp(x, *c, plane_heights=planes)
             (out * gout).sum().backward()
@@ -324,8 +334,6 @@ class TestBevWarp:
             monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1 << 62)
             x1 = f.clone().requires_grad_()
             (g.bev_warp(x1, *c, plane_heights=planes) * gout).sum().backward()
-        finally:
-            torch.set_num_threads(threads)
         torch.testing.assert_close(out, expect, atol=1e-10, rtol=0)
         assert torch.equal(x.grad, x1.grad)
         rows = W_._transpose_rows(f.contiguous(), 5, 12 * 16, 8)
@@ -335,24 +343,16 @@ class TestBevWarp:
         # Several caller threads share the one pool: every result must be complete and its own.
         from concurrent.futures import ThreadPoolExecutor
 
-        monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1)
-        threads = torch.get_num_threads()
-        torch.set_num_threads(2)
-        try:
+        with _threaded(monkeypatch):
             xs = [torch.randn(3, 5, 6, 7) + i for i in range(12)]
             with ThreadPoolExecutor(4) as callers:
                 outs = list(callers.map(lambda x: W_._transpose_rows(x, 3, 42, 5), xs))
-        finally:
-            torch.set_num_threads(threads)
         for x, o in zip(xs, outs, strict=True):
             assert torch.equal(o, x.permute(0, 2, 3, 1).reshape(3, 42, 5))
 
     def test_threaded_transpose_in_inference_mode(self, monkeypatch):
         # Worker threads do not inherit inference mode; writing an inference tensor outside it raises.
-        monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1)
-        threads = torch.get_num_threads()
-        torch.set_num_threads(2)
-        try:
+        with _threaded(monkeypatch):
             f = torch.randn(4, 6, 12, 16)
             cam = _cam(4, dtype=torch.float32, scale=1 / 32)
             with torch.inference_mode():
@@ -360,8 +360,6 @@ class TestBevWarp:
             expect = g.bev_warp(
                 f.contiguous(memory_format=torch.channels_last), **cam, plane_heights=(0.0, 1.5)
             )
-        finally:
-            torch.set_num_threads(threads)
         assert all(torch.equal(o, expect) for o in outs)
 
     @pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
@@ -370,17 +368,12 @@ class TestBevWarp:
         # rather than wait forever on the inherited one.
         import multiprocessing as mp
 
-        monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1)
-        threads = torch.get_num_threads()
-        torch.set_num_threads(2)
-        try:
+        with _threaded(monkeypatch):
             x = torch.randn(4, 6, 8, 10)
             W_._transpose_rows(x, 4, 80, 6)  # the parent's pool exists now
             ctx = mp.get_context("fork")
             with ctx.Pool(1) as pool:
                 got = pool.apply_async(_child_transpose, (x,)).get(timeout=60)
-        finally:
-            torch.set_num_threads(threads)
         assert torch.equal(got, x.permute(0, 2, 3, 1).reshape(4, 80, 6))
 
     def test_half_precision_features(self):
