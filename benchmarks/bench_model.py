@@ -34,6 +34,7 @@ import torch
 from torch.utils import benchmark
 
 import sdca_geom
+from sdca_models import allocator
 from sdca_models.bevnet import build_bevnet
 from sdca_models.losses import bevnet_loss
 
@@ -149,7 +150,8 @@ def main() -> None:
     iters = 1 if args.quick else args.iters
     print(
         f"# bench_model: torch {torch.__version__}, {platform.processor() or platform.machine()}, "
-        f"{torch.get_num_threads()} threads, input {args.size[0]}x{args.size[1]}, float32"
+        f"{torch.get_num_threads()} threads, input {args.size[0]}x{args.size[1]}, float32; "
+        f"{allocator.describe()}"
     )
     results = []
     for preset in args.presets:
@@ -186,4 +188,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    allocator.configure()  # as the sdca commands run; SDCA_MALLOC=system for glibc's own
     main()

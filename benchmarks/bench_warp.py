@@ -7,7 +7,10 @@ Usage::
 
     python benchmarks/bench_warp.py            # full run; writes the table to benchmarks/README.md
     python benchmarks/bench_warp.py --quick    # a short smoke run; prints only (add --write to record)
-    THP_MEM_ALLOC_ENABLE=1 python benchmarks/bench_warp.py --no-write   # PyTorch's huge-page allocation
+    SDCA_MALLOC=system python benchmarks/bench_warp.py --out-dir DIR   # glibc's default malloc
+
+It runs under the ``sdca`` commands' memory policy (:mod:`sdca_models.allocator`: freed memory is
+kept, not unmapped), as ``sdca bench warp`` does; the machine line says which.
 """
 
 from __future__ import annotations
@@ -16,10 +19,13 @@ import sys
 from pathlib import Path
 
 try:
-    from sdca_models.benchmarks_warp import main
+    from sdca_models import allocator
 except ImportError:  # a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-    from sdca_models.benchmarks_warp import main
+    from sdca_models import allocator
 
 if __name__ == "__main__":
+    allocator.configure()  # the sdca commands' memory policy; SDCA_MALLOC=system for glibc's own
+    from sdca_models.benchmarks_warp import main
+
     sys.exit(main())

@@ -335,14 +335,16 @@ def machine_info() -> dict:
 
 def allocator_info() -> str:
     """How large CPU allocations get their pages: it moves every forward time here (docs/warp.md)."""
-    names = ("GLIBC_TUNABLES", "THP_MEM_ALLOC_ENABLE", "LD_PRELOAD")
+    from .allocator import describe
+
+    names = ("THP_MEM_ALLOC_ENABLE", "LD_PRELOAD")
     knobs = [f"{k}={os.environ[k]}" for k in names if os.environ.get(k)]
     try:
         with open("/sys/kernel/mm/transparent_hugepage/enabled") as fh:
             mode = fh.read().split("[", 1)[1].split("]", 1)[0]
     except (OSError, IndexError):
         mode = "unknown"
-    return (", ".join(knobs) if knobs else "default allocator") + f"; THP mode {mode}"
+    return ", ".join([describe(), *knobs]) + f"; THP mode {mode}"
 
 
 # --------------------------------------------------------------------------------------------------

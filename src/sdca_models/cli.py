@@ -44,5 +44,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     return int(args.func(args) or 0)
 
 
-if __name__ == "__main__":
+def entry() -> None:
+    """The ``sdca`` console command: apply the process's memory policy, then :func:`main`.
+
+    The policy (:mod:`sdca_models.allocator`, ``SDCA_MALLOC``) belongs to the program, not to
+    :func:`main`, which tests and other programs call in their own process.
+    """
+    from . import allocator
+
+    try:
+        allocator.configure()
+    except ValueError as err:
+        print(f"sdca: error: {err}", file=sys.stderr)
+        sys.exit(2)
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,117 @@
+"""The sdca commands' memory policy (sdca_models.allocator): it must keep freed memory mapped.
+
+Each behavioural check runs in a fresh interpreter: the policy is process-wide and cannot be undone.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from sdca_models import allocator
+
+glibc = pytest.mark.skipif(
+    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="the policy acts on glibc only"
+)
+
+# Faults taken by the second of two allocate-fill-free rounds of a 64 MiB tensor (16384 pages of 4 KiB).
+_PROBE = textwrap.dedent(
+    """
+    import resource, sys, torch
+    from sdca_models import allocator
+    if sys.argv[1] != "none":
+        print(allocator.configure(sys.argv[1]), file=sys.stderr)
+    n = 16 << 20
+    for _ in range(2):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        t = torch.empty(n, dtype=torch.float32).fill_(1.0)
+        del t
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    """
+)
+
+
+def _second_round_faults(policy: str) -> int:
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", allocator.ENV)}
+    out = subprocess.run(
+        [sys.executable, "-c", _PROBE, policy],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        check=True,
+    )
+    return int(out.stdout.strip().splitlines()[-1])
+
+
+@glibc
+def test_retain_reuses_freed_pages_and_system_does_not():
+    pages = (64 << 20) // 4096
+    # glibc's default maps a 64 MiB request afresh each time: every page faults again.
+    assert _second_round_faults("none") > pages // 2
+    assert _second_round_faults("system") > pages // 2
+    # Retained: the second tensor lands on the pages of the first.
+    assert _second_round_faults("retain") < pages // 20
+
+
+@glibc
+def test_describe_names_the_policy_in_a_fresh_process():
+    code = (
+        "from sdca_models import allocator; print(allocator.describe()); "
+        "allocator.configure(); print(allocator.describe())"
+    )
+    env = {k: v for k, v in os.environ.items() if k != allocator.ENV}
+    lines = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60, check=True
+    ).stdout.splitlines()
+    assert lines[0].startswith("system malloc")
+    assert "retains freed memory" in lines[1] and "SDCA_MALLOC=retain" in lines[1]
+
+
+def test_bad_policy_names_the_variable(monkeypatch):
+    monkeypatch.setattr(allocator, "_applied", None)
+    monkeypatch.setenv(allocator.ENV, "jemalloc")
+    with pytest.raises(ValueError, match="SDCA_MALLOC must be one of retain, system, got 'jemalloc'"):
+        allocator.configure()
+    with pytest.raises(ValueError, match="policy must be one of"):
+        allocator.configure("fast")
+
+
+def test_switching_policy_is_refused(monkeypatch):
+    monkeypatch.setattr(allocator, "_applied", None)
+    monkeypatch.setattr(allocator, "_active", False)
+    assert allocator.configure("system").startswith("system malloc")
+    assert allocator.current() == "system"
+    assert allocator.configure("system").startswith("system malloc")  # idempotent
+    with pytest.raises(RuntimeError, match="already 'system'"):
+        allocator.configure("retain")
+
+
+def test_sdca_command_rejects_a_bad_policy():
+    env = dict(os.environ, **{allocator.ENV: "bogus"})
+    out = subprocess.run(
+        [sys.executable, "-m", "sdca_models.cli", "--version"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert out.returncode == 2
+    assert "SDCA_MALLOC must be one of" in out.stderr
+
+
+@glibc
+def test_sdca_command_applies_the_policy(monkeypatch):
+    from sdca_models import cli
+
+    seen = []
+    monkeypatch.setattr(allocator, "configure", lambda policy=None: seen.append(policy) or "x")
+    monkeypatch.setattr(cli, "main", lambda argv=None: 0)
+    with pytest.raises(SystemExit) as exc:
+        cli.entry()
+    assert exc.value.code == 0 and seen == [None]
