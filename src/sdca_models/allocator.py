@@ -3,22 +3,26 @@
 Why. glibc serves every request above its mmap threshold (at most 32 MiB) with a fresh ``mmap`` and
 returns it with ``munmap`` on free. PyTorch's CPU allocator does not cache, so every large tensor
 (BEV-Net's 432 MiB BEV feature maps, their gradients, the backbone's activations) is faulted in page
-by page, 4 KiB at a time, at every step: allocating and filling the warp's output costs ~99 ms of page
-faults and ~28 ms of writing. With ``M_MMAP_MAX = 0`` every request comes from the heap, and with a
-large ``M_TRIM_THRESHOLD`` freed memory stays there for the next step (the same as the caching
-allocators PyTorch uses on GPUs, or jemalloc/tcmalloc preloaded). Measured on the 2-core Xeon
-(``benchmarks/README.md``, ``docs/warp.md``): ``bevnet-small`` trains 1.1-1.3x faster at the same peak
-RSS, and ``bev_warp``'s forward at the BEV-Net workload drops from ~150 ms to ~60 ms.
+by page, 4 KiB at a time, at every step: allocating and filling the warp's output takes ~99 ms on fresh
+pages and ~28 ms on retained ones. With ``M_MMAP_MAX = 0`` every request comes from the heap, and with
+a large ``M_TRIM_THRESHOLD`` freed memory stays there for the next step (what the caching allocators
+PyTorch uses on GPUs, or a preloaded jemalloc/tcmalloc, do too).
+
+Measured on the 2-core Xeon (``benchmarks/README.md``, ``docs/training.md``): the paper's ``bevnet``
+trains 2x faster on the CPU (B = 8: 52 vs 106 s per step) and ``bevnet-small`` 1.1-1.3x faster;
+``bev_warp``'s forward at the BEV-Net workload drops from ~150 ms to ~60 ms.
+
+Cost. Freed blocks are reused, not returned, so the peak resident memory grows: PyTorch allocates
+with ``posix_memalign(64)``, which asks glibc 2.36 for slightly more than a freed block of the same
+size holds, so a repeated allocation takes fresh heap until freed neighbours coalesce. Measured peaks:
+``bevnet`` at B = 8 21.3 vs 17.1 GiB, ``bevnet-small`` 2.8 vs 2.7 GiB, a loop of BEV-Net-sized warps
+2.2 vs 1.4 GiB. Where memory is tight, ``SDCA_MALLOC=system`` keeps glibc's defaults.
 
 Scope. It is a process-wide choice, so only the programs apply it: the ``sdca`` console command and
 the benchmark scripts call :func:`configure` once at start; importing ``sdca_geom`` or
 ``sdca_models`` never changes the allocator. A library user can get the same with
 ``GLIBC_TUNABLES=glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=2147483647`` or by calling
-:func:`configure` in their own program. ``SDCA_MALLOC=system`` keeps glibc's defaults.
-
-Cost. The process's resident memory no longer shrinks after a peak (up to 2 GiB of free heap top is
-kept; free blocks inside the heap are reused for later requests). Other C libraries (musl, macOS) are
-left as they are.
+:func:`configure` in their own program. Other C libraries (musl, macOS) are left as they are.
 """
 
 from __future__ import annotations

@@ -19,24 +19,25 @@ glibc = pytest.mark.skipif(
     platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="the policy acts on glibc only"
 )
 
-# Faults taken by the second of two allocate-fill-free rounds of a 64 MiB tensor (16384 pages of 4 KiB).
+# Minor page faults of each of 16 allocate-fill-free rounds of a 64 MiB tensor (16384 pages of 4 KiB).
 _PROBE = textwrap.dedent(
     """
     import resource, sys, torch
     from sdca_models import allocator
     if sys.argv[1] != "none":
-        print(allocator.configure(sys.argv[1]), file=sys.stderr)
-    n = 16 << 20
-    for _ in range(2):
+        allocator.configure(sys.argv[1])
+    faults = []
+    for _ in range(16):
         before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        t = torch.empty(n, dtype=torch.float32).fill_(1.0)
+        t = torch.empty(16 << 20, dtype=torch.float32).fill_(1.0)
         del t
-    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    print(*faults)
     """
 )
 
 
-def _second_round_faults(policy: str) -> int:
+def _faults_per_round(policy: str) -> list[int]:
     env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", allocator.ENV)}
     out = subprocess.run(
         [sys.executable, "-c", _PROBE, policy],
@@ -46,17 +47,19 @@ def _second_round_faults(policy: str) -> int:
         timeout=120,
         check=True,
     )
-    return int(out.stdout.strip().splitlines()[-1])
+    return [int(f) for f in out.stdout.split()]
 
 
 @glibc
 def test_retain_reuses_freed_pages_and_system_does_not():
     pages = (64 << 20) // 4096
-    # glibc's default maps a 64 MiB request afresh each time: every page faults again.
-    assert _second_round_faults("none") > pages // 2
-    assert _second_round_faults("system") > pages // 2
-    # Retained: the second tensor lands on the pages of the first.
-    assert _second_round_faults("retain") < pages // 20
+    # glibc's default maps a 64 MiB request afresh each time: every round faults every page again.
+    for policy in ("none", "system"):
+        assert all(f > pages // 2 for f in _faults_per_round(policy)[4:]), policy
+    # Retained: after a few rounds the tensor lands on pages already faulted in. (PyTorch's 64-byte
+    # posix_memalign asks for a little more than a freed block of the same size holds, so glibc 2.36
+    # takes fresh heap until freed neighbours coalesce: up to ~8 rounds here.)
+    assert sum(_faults_per_round("retain")[12:]) < pages // 20
 
 
 @glibc
@@ -115,3 +118,9 @@ def test_sdca_command_applies_the_policy(monkeypatch):
     with pytest.raises(SystemExit) as exc:
         cli.entry()
     assert exc.value.code == 0 and seen == [None]
+
+
+def test_benchmark_tables_name_the_policy():
+    from sdca_models.benchmarks_warp import allocator_info
+
+    assert allocator_info().startswith(allocator.describe())
