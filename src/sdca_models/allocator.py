@@ -9,13 +9,13 @@ a large ``M_TRIM_THRESHOLD`` freed memory stays there for the next step (what th
 PyTorch uses on GPUs, or a preloaded jemalloc/tcmalloc, do too).
 
 Measured on the 2-core Xeon (``benchmarks/README.md``, ``docs/training.md``): the paper's ``bevnet``
-trains 2x faster on the CPU (B = 8: 52 vs 106 s per step) and ``bevnet-small`` 1.1-1.3x faster;
+trains 1.8x faster on the CPU (B = 8: 52 vs 97 s per step) and ``bevnet-small`` ~1.14x faster;
 ``bev_warp``'s forward at the BEV-Net workload drops from ~150 ms to ~60 ms.
 
 Cost. Freed blocks are reused, not returned, so the peak resident memory grows: PyTorch allocates
 with ``posix_memalign(64)``, which asks glibc 2.36 for slightly more than a freed block of the same
 size holds, so a repeated allocation takes fresh heap until freed neighbours coalesce. Measured peaks:
-``bevnet`` at B = 8 21.3 vs 17.1 GiB, ``bevnet-small`` 2.8 vs 2.7 GiB, a loop of BEV-Net-sized warps
+``bevnet`` at B = 8 21.3 vs 16.3 GiB, ``bevnet-small`` 2.7-2.9 vs 2.6-2.8 GiB, a loop of BEV-Net-sized warps
 2.2 vs 1.4 GiB. Where memory is tight, ``SDCA_MALLOC=system`` keeps glibc's defaults.
 
 Scope. It is a process-wide choice, so only the programs apply it: the ``sdca`` console command and
