@@ -188,5 +188,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    allocator.configure()  # as the sdca commands run; SDCA_MALLOC=system for glibc's own
+    allocator.configure_or_exit("bench_model.py")  # as the sdca commands run; SDCA_MALLOC=system opts out
     main()

@@ -25,7 +25,7 @@ except ImportError:  # a checkout without `pip install -e .`
     from sdca_models import allocator
 
 if __name__ == "__main__":
-    allocator.configure()  # the sdca commands' memory policy; SDCA_MALLOC=system for glibc's own
+    allocator.configure_or_exit("bench_warp.py")  # as the sdca commands run; SDCA_MALLOC=system opts out
     from sdca_models.benchmarks_warp import main
 
     sys.exit(main())

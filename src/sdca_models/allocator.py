@@ -30,6 +30,7 @@ from __future__ import annotations
 import ctypes
 import os
 import platform
+import sys
 
 #: Environment variable that chooses the policy: ``retain`` (the default) or ``system``.
 ENV = "SDCA_MALLOC"
@@ -84,6 +85,15 @@ def configure(policy: str | None = None) -> str:
             _active = True
     _applied = policy
     return describe()
+
+
+def configure_or_exit(prog: str) -> None:
+    """:func:`configure` from ``$SDCA_MALLOC`` at a program's start; a bad value exits with status 2."""
+    try:
+        configure()
+    except ValueError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def describe() -> str:

@@ -47,6 +47,8 @@ from torch.utils import benchmark
 
 import sdca_geom as g
 
+from . import allocator
+
 MARK_BEGIN = "<!-- bench_warp:begin -->"
 MARK_END = "<!-- bench_warp:end -->"
 
@@ -335,8 +337,6 @@ def machine_info() -> dict:
 
 def allocator_info() -> str:
     """How large CPU allocations get their pages: it moves every forward time here (docs/warp.md)."""
-    from .allocator import describe
-
     names = ("THP_MEM_ALLOC_ENABLE", "LD_PRELOAD")
     knobs = [f"{k}={os.environ[k]}" for k in names if os.environ.get(k)]
     try:
@@ -344,7 +344,7 @@ def allocator_info() -> str:
             mode = fh.read().split("[", 1)[1].split("]", 1)[0]
     except (OSError, IndexError):
         mode = "unknown"
-    return ", ".join([describe(), *knobs]) + f"; THP mode {mode}"
+    return ", ".join([allocator.describe(), *knobs]) + f"; THP mode {mode}"
 
 
 # --------------------------------------------------------------------------------------------------

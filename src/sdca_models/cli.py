@@ -52,11 +52,7 @@ def entry() -> None:
     """
     from . import allocator
 
-    try:
-        allocator.configure()
-    except ValueError as err:
-        print(f"sdca: error: {err}", file=sys.stderr)
-        sys.exit(2)
+    allocator.configure_or_exit("sdca")
     sys.exit(main())
 
 

@@ -6,7 +6,6 @@ Each behavioural check runs in a fresh interpreter: the policy is process-wide a
 from __future__ import annotations
 
 import os
-import platform
 import subprocess
 import sys
 import textwrap
@@ -15,9 +14,7 @@ import pytest
 
 from sdca_models import allocator
 
-glibc = pytest.mark.skipif(
-    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="the policy acts on glibc only"
-)
+glibc = pytest.mark.skipif(allocator._mallopt() is None, reason="the policy acts on glibc only")
 
 # Minor page faults of each of 16 allocate-fill-free rounds of a 64 MiB tensor (16384 pages of 4 KiB).
 _PROBE = textwrap.dedent(
