@@ -13,8 +13,8 @@ the feature map is read there with bilinear interpolation. Conventions (``docs/w
   :data:`HEIGHT_MIN` (gradients pass where the value was not clamped, as with :func:`torch.clamp`).
   Shapes, dtypes, sizes and non-finite values still raise.
 
-The fast path is a 4-tap gather over the features' pixel rows (channels-last: a view, NCHW: one
-blocked transposed copy), :func:`torch.nn.functional.embedding_bag` with per-tap bilinear weights, which
+The fast path is a 4-tap gather over the features' pixel rows (channels-last: a view, NCHW: a tiled
+transposed copy), :func:`torch.nn.functional.embedding_bag` with per-tap bilinear weights, which
 reads each tap's ``C`` contiguous values and writes every output value once; autograd through it is exact
 for the features and, through the tap weights, for the sampling coordinates and hence the pose. The
 separable structure of ``_I H_B`` (image row and depth depend on the BEV row only) keeps the row
@@ -25,10 +25,7 @@ quantities ``W_B`` times smaller than the pixel grid. Results are views with cha
 from __future__ import annotations
 
 import math
-import os
-import threading
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import torch
 import torch.nn.functional as F
@@ -119,72 +116,32 @@ def _taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.dtype
     return (j0, j1), ((1 - frac) * (i0 == j0), frac * (i1 == j1))
 
 
-#: Transposes of at least this many bytes are split over worker threads (below it, the hand-off costs
-#: more than it saves).
-_PARALLEL_MIN_BYTES = 1 << 22
-
-_pool_lock = threading.Lock()
-_pools: dict[int, ThreadPoolExecutor] = {}
-
-
-def _forget_pools() -> None:
-    # A forked child (a DataLoader worker, a "fork" multiprocessing pool) inherits the executors but
-    # not their threads, so submitting to one would wait forever; and the lock may have been held.
-    global _pool_lock
-    _pool_lock = threading.Lock()
-    _pools.clear()
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pools)
-
-
-def _transpose_pool(workers: int) -> ThreadPoolExecutor:
-    """A pool of ``workers`` idle threads for the transposes, one per size, made on first use.
-
-    Pools are never shut down, so a caller on another thread can never meet a closed one.
-    """
-    with _pool_lock:
-        pool = _pools.get(workers)
-        if pool is None:
-            pool = _pools[workers] = ThreadPoolExecutor(workers, thread_name_prefix="sdca-warp")
-        return pool
+#: Bytes in the blocks of the tiled transpose: one cache line.
+_TILE_BYTES = 64
 
 
 def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
-    """``(B, R, K)`` from a contiguous ``(B, K, R)`` buffer ``x``, by B two-dimensional transposes.
+    """``(B, R, K)`` from a contiguous ``(B, K, R)`` buffer ``x``: a tiled transpose in two copies.
 
-    A 2-D transposed copy takes ATen's cache-blocked path, about 1.6x faster here than the generic
-    permuted copy of the 4-D tensor, but on one thread. With ``torch.get_num_threads() > 1`` and a
-    large input the B copies are shared by that many threads (ATen releases the GIL during a copy):
-    at the BEV-Net workload on 2 cores that saves 4-8 ms forward and 20-33 ms forward+backward
-    (``docs/warp.md``).
+    A one-copy transpose reads (or writes) one element per cache line: ATen's 2-D transposed copy is
+    scalar and single-threaded, the generic permuted copy no better. With blocks of ``k`` elements (64
+    bytes), the first copy transposes ``k``-row strips (``(K/k, k, R) -> (K/k, R, k)``: ``k`` source
+    rows streamed side by side, the destination written in full lines) and the second moves whole
+    blocks (``(K/k, R, k) -> (R, K/k, k)``), so each copy reads and writes full cache lines, and ATen
+    shares both between torch's threads. At the BEV-Net workload (8 x 512 x 3072 float32, 2 cores) that
+    is 9 ms against 13-19 ms for the 2-D transposes (``docs/warp.md``). When ``k`` divides only ``R`` the
+    blocks are taken along ``R`` (the same two copies in the other order); when it divides neither, one
+    permuted copy.
     """
-    src = x.detach().reshape(B, K, R)  # never recorded by autograd, whichever thread copies
-    out = torch.empty(B, R, K, dtype=x.dtype, device=x.device)
-
-    def part(bs: range) -> None:
-        for b in bs:
-            out[b].copy_(src[b].t())
-
-    threads = min(torch.get_num_threads(), B)
-    if threads < 2 or x.numel() * x.element_size() < _PARALLEL_MIN_BYTES:
-        part(range(B))
-        return out
-    # Grad and inference modes are thread-local: the workers copy in the caller's inference mode (an
-    # inference tensor may only be written inside it) and with autograd off.
-    inference = torch.is_inference_mode_enabled()
-
-    def worker(bs: range) -> None:
-        with torch.inference_mode(inference), torch.no_grad():
-            part(bs)
-
-    pool = _transpose_pool(threads - 1)
-    futures = [pool.submit(worker, range(i, B, threads)) for i in range(1, threads)]
-    part(range(0, B, threads))
-    for f in futures:
-        f.result()
-    return out
+    src = x.detach()  # never recorded by autograd: _PixelRows is the op
+    k = max(1, _TILE_BYTES // src.element_size())
+    if K % k == 0:
+        strips = src.view(B, K // k, k, R).transpose(2, 3).contiguous()
+        return strips.transpose(1, 2).contiguous().view(B, R, K)
+    if R % k == 0:
+        blocks = src.view(B, K, R // k, k).transpose(1, 2).contiguous()
+        return blocks.transpose(2, 3).contiguous().view(B, R, K)
+    return src.view(B, K, R).transpose(1, 2).contiguous()
 
 
 class _PixelRows(torch.autograd.Function):

@@ -7,7 +7,6 @@ Kornia's ``warp_perspective`` and exact properties (bilinear interpolation repro
 
 from __future__ import annotations
 
-import contextlib
 import math
 
 import numpy as np
@@ -83,24 +82,6 @@ def _cam(B=3, seed=0, dtype=f64, scale=1 / 8):
 # ------------------------------------------------------------------------------------------------
 # bev_warp.
 # ------------------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def _threaded(monkeypatch, threads=2):
-    """torch at ``threads`` threads and every transpose on the threaded path, restored afterwards."""
-    monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1)
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-def _child_transpose(x):
-    # The forked child inherits the lowered _PARALLEL_MIN_BYTES; its thread count is set again.
-    torch.set_num_threads(2)
-    return W_._transpose_rows(x, 4, 80, 6)
 
 
 class TestBevWarp:
@@ -317,64 +298,52 @@ class TestBevWarp:
         sliced = g.bev_warp(torch.randn(2, 12, 12, 16)[:, ::2] * 0 + f, **cam, plane_heights=(0.0, 1.6))
         assert torch.equal(base, cl) and torch.equal(base, sliced)
 
-    def test_threaded_transpose_is_exact_in_value_and_gradient(self, monkeypatch):
-        # Inputs of at least _PARALLEL_MIN_BYTES are transposed by several threads; lower the bar so
-        # that a small problem takes that path, odd B so the threads get unequal shares.
-        f = torch.randn(5, 8, 12, 16, dtype=f64)
-        cam = _cam(5, scale=1 / 32)
+    @pytest.mark.parametrize(
+        ("B", "K", "R", "dtype"),
+        [
+            (3, 32, 20, torch.float32),  # blocks of 16 along K (the channels)
+            (2, 24, 16, torch.float64),  # blocks of 8 along K
+            (2, 20, 48, torch.float32),  # 16 divides R only: blocks along R
+            (2, 5, 7, torch.float32),  # neither: one permuted copy
+            (1, 64, 6, torch.bfloat16),  # blocks of 32 two-byte values
+        ],
+    )
+    def test_tiled_transpose_is_a_transpose(self, B, K, R, dtype):
+        x = torch.randn(B, K, R).to(dtype)
+        x.view(-1)[::7] = float("nan")  # copies move bits: non-finite values stay where they are
+        x.view(-1)[3::11] = float("inf")
+        got = W_._transpose_rows(x, B, R, K)
+        expect = x.transpose(1, 2)
+        assert got.is_contiguous() and got.shape == (B, R, K)
+        assert torch.equal(got.isnan(), expect.isnan())
+        assert torch.equal(torch.nan_to_num(got), torch.nan_to_num(expect))
+
+    @pytest.mark.parametrize("C", [16, 6])  # tiled along the channels; along the pixels (H W = 192)
+    def test_nchw_input_matches_channels_last_in_value_and_gradient(self, C):
+        # NCHW input goes through the transposed table (_PixelRows), channels-last input through a view:
+        # values and every gradient must be identical, and equal to the grid_sample reference.
+        f = torch.randn(3, C, 12, 16, dtype=f64)
+        cam = _cam(3, scale=1 / 32)
         planes = (0.0, 1.2, 1.7)
         c = (cam["height"], cam["pitch"], cam["fu"], cam["fv"], 8.0, 6.0)
         expect = reference_bev_warp(f, *c, planes, (12, 16))
         gout = torch.randn_like(expect)
-        with _threaded(monkeypatch, 3):
-            x = f.clone().requires_grad_()
-            out = g.bev_warp(x, *c, plane_heights=planes)
-            (out * gout).sum().backward()
-            # the same through the one-thread path
-            monkeypatch.setattr(W_, "_PARALLEL_MIN_BYTES", 1 << 62)
-            x1 = f.clone().requires_grad_()
-            (g.bev_warp(x1, *c, plane_heights=planes) * gout).sum().backward()
+        x = f.clone().requires_grad_()
+        out = g.bev_warp(x, *c, plane_heights=planes)
+        (out * gout).sum().backward()
+        xc = f.contiguous(memory_format=torch.channels_last).requires_grad_()
+        outc = g.bev_warp(xc, *c, plane_heights=planes)
+        (outc * gout).sum().backward()
         torch.testing.assert_close(out, expect, atol=1e-10, rtol=0)
-        assert torch.equal(x.grad, x1.grad)
-        rows = W_._transpose_rows(f.contiguous(), 5, 12 * 16, 8)
-        assert torch.equal(rows, f.permute(0, 2, 3, 1).reshape(5, 12 * 16, 8))
+        assert torch.equal(out, outc) and torch.equal(x.grad, xc.grad)
 
-    def test_threaded_transpose_from_concurrent_callers(self, monkeypatch):
-        # Several caller threads share the one pool: every result must be complete and its own.
-        from concurrent.futures import ThreadPoolExecutor
-
-        with _threaded(monkeypatch):
-            xs = [torch.randn(3, 5, 6, 7) + i for i in range(12)]
-            with ThreadPoolExecutor(4) as callers:
-                outs = list(callers.map(lambda x: W_._transpose_rows(x, 3, 42, 5), xs))
-        for x, o in zip(xs, outs, strict=True):
-            assert torch.equal(o, x.permute(0, 2, 3, 1).reshape(3, 42, 5))
-
-    def test_threaded_transpose_in_inference_mode(self, monkeypatch):
-        # Worker threads do not inherit inference mode; writing an inference tensor outside it raises.
-        with _threaded(monkeypatch):
-            f = torch.randn(4, 6, 12, 16)
-            cam = _cam(4, dtype=torch.float32, scale=1 / 32)
-            with torch.inference_mode():
-                outs = [g.bev_warp(f, **cam, plane_heights=(0.0, 1.5)) for _ in range(5)]
-            expect = g.bev_warp(
-                f.contiguous(memory_format=torch.channels_last), **cam, plane_heights=(0.0, 1.5)
-            )
-        assert all(torch.equal(o, expect) for o in outs)
-
-    @pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
-    def test_threaded_transpose_after_fork(self, monkeypatch):
-        # A forked child inherits the parent's pool object without its threads: it must make its own
-        # rather than wait forever on the inherited one.
-        import multiprocessing as mp
-
-        with _threaded(monkeypatch):
-            x = torch.randn(4, 6, 8, 10)
-            W_._transpose_rows(x, 4, 80, 6)  # the parent's pool exists now
-            ctx = mp.get_context("fork")
-            with ctx.Pool(1) as pool:
-                got = pool.apply_async(_child_transpose, (x,)).get(timeout=60)
-        assert torch.equal(got, x.permute(0, 2, 3, 1).reshape(4, 80, 6))
+    def test_nchw_input_in_inference_mode(self):
+        f = torch.randn(4, 16, 12, 16)
+        cam = _cam(4, dtype=torch.float32, scale=1 / 32)
+        with torch.inference_mode():
+            out = g.bev_warp(f, **cam, plane_heights=(0.0, 1.5))
+        expect = g.bev_warp(f.contiguous(memory_format=torch.channels_last), **cam, plane_heights=(0.0, 1.5))
+        assert torch.equal(out, expect)
 
     def test_half_precision_features(self):
         f = torch.randn(1, 4, 12, 16)
