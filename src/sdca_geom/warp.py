@@ -118,6 +118,8 @@ def _taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.dtype
 
 #: Bytes in the blocks of the tiled transpose: one cache line.
 _TILE_BYTES = 64
+#: The tiled transpose goes through a reused buffer of about this many bytes, a few images at a time.
+_CHUNK_BYTES = 1 << 22
 
 
 def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
@@ -128,20 +130,31 @@ def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
     bytes), the first copy transposes ``k``-row strips (``(K/k, k, R) -> (K/k, R, k)``: ``k`` source
     rows streamed side by side, the destination written in full lines) and the second moves whole
     blocks (``(K/k, R, k) -> (R, K/k, k)``), so each copy reads and writes full cache lines, and ATen
-    shares both between torch's threads. At the BEV-Net workload (8 x 512 x 3072 float32, 2 cores) that
-    is 9 ms against 13-19 ms for the 2-D transposes (``docs/warp.md``). When ``k`` divides only ``R`` the
-    blocks are taken along ``R`` (the same two copies in the other order); when it divides neither, one
-    permuted copy.
+    shares both between torch's threads. The strips go through one reused buffer of a few MiB, a chunk
+    of images at a time, which stays in cache and keeps the workspace O(1) (with glibc's default malloc
+    an input-sized temporary would be a fresh mmap, faulted in on every call). At the BEV-Net workload
+    (8 x 512 x 3072 float32, 2 cores) that is 8-9 ms against 13-19 ms for B 2-D transposes
+    (``docs/warp.md``). When ``k`` divides only ``R`` the blocks are taken along ``R`` (the same two
+    copies in the other order); when it divides neither, one permuted copy.
     """
     src = x.detach()  # never recorded by autograd: _PixelRows is the op
+    out = torch.empty(B, R, K, dtype=src.dtype, device=src.device)
     k = max(1, _TILE_BYTES // src.element_size())
     if K % k == 0:
-        strips = src.view(B, K // k, k, R).transpose(2, 3).contiguous()
-        return strips.transpose(1, 2).contiguous().view(B, R, K)
-    if R % k == 0:
-        blocks = src.view(B, K, R // k, k).transpose(1, 2).contiguous()
-        return blocks.transpose(2, 3).contiguous().view(B, R, K)
-    return src.view(B, K, R).transpose(1, 2).contiguous()
+        tiles, staged = src.view(B, K // k, k, R).transpose(2, 3), out.view(B, R, K // k, k)
+        swap = lambda t: t.transpose(1, 2)  # (n, K/k, R, k) -> (n, R, K/k, k)
+    elif R % k == 0:
+        tiles, staged = src.view(B, K, R // k, k).transpose(1, 2), out.view(B, R // k, k, K)
+        swap = lambda t: t.transpose(2, 3)  # (n, R/k, K, k) -> (n, R/k, k, K)
+    else:
+        return out.copy_(src.view(B, K, R).transpose(1, 2))
+    n = max(1, min(B, _CHUNK_BYTES // max(1, R * K * src.element_size())))
+    buf = torch.empty((n, *tiles.shape[1:]), dtype=src.dtype, device=src.device)
+    for b in range(0, B, n):
+        m = min(n, B - b)
+        buf[:m].copy_(tiles[b : b + m])
+        staged[b : b + m].copy_(swap(buf[:m]))
+    return out
 
 
 class _PixelRows(torch.autograd.Function):

@@ -106,6 +106,11 @@ def describe() -> str:
     return f"system malloc{extra}{note}"
 
 
+def retaining() -> bool:
+    """Whether freed memory is being kept in this process (``"retain"`` applied and taken by glibc)."""
+    return _active
+
+
 def current() -> str | None:
     """The policy :func:`configure` applied in this process, or ``None`` before it is called."""
     return _applied

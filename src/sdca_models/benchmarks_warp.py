@@ -440,24 +440,73 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def write_readme(readme: Path, text: str, command: str) -> None:
-    """Replace (or append) the bench_warp section of ``readme`` between its markers."""
-    section = "\n".join(
-        [
-            MARK_BEGIN,
-            "## BEV warp (`bench_warp.py`, issue 3)",
-            "",
-            f"Command: `{command}`",
-            "",
-            text,
-            MARK_END,
-        ]
-    )
+#: The two memory policies a run can be made under, in the order of the README's parts.
+POLICY_PARTS = {
+    "retain": (
+        "### 1. The sdca commands' memory policy (`SDCA_MALLOC=retain`)",
+        "python benchmarks/bench_warp.py",
+        "bench_warp",
+    ),
+    "system": (
+        "### 2. glibc's default (`SDCA_MALLOC=system`)",
+        "SDCA_MALLOC=system python benchmarks/bench_warp.py",
+        "bench_warp_system",
+    ),
+}
+
+
+def run_policy() -> str:
+    """``"retain"`` when this process keeps freed memory (:mod:`sdca_models.allocator`), else ``"system"``."""
+    return "retain" if allocator.retaining() else "system"
+
+
+def _part_marks(policy: str) -> tuple[str, str]:
+    return f"<!-- bench_warp:{policy}:begin -->", f"<!-- bench_warp:{policy}:end -->"
+
+
+def _parts(section: str) -> dict[str, str]:
+    """The per-policy parts (marker to marker, inclusive) found in an existing section."""
+    found = {}
+    for policy in POLICY_PARTS:
+        begin, end = _part_marks(policy)
+        if begin in section and end in section.split(begin, 1)[1]:
+            found[policy] = begin + section.split(begin, 1)[1].split(end, 1)[0] + end
+    return found
+
+
+def write_readme(readme: Path, text: str, command: str, policy: str = "retain") -> None:
+    """Write this run's table into its policy's part of the bench_warp section of ``readme``.
+
+    The section holds one part per memory policy (:data:`POLICY_PARTS`); a run replaces its own part
+    and keeps the other's, so the two runs the README compares are made by two commands. Text outside
+    the section's markers (the notes on reading the runs) is left as it is.
+    """
+    if policy not in POLICY_PARTS:
+        raise ValueError(f"policy must be one of {', '.join(POLICY_PARTS)}, got {policy!r}")
     old = readme.read_text() if readme.exists() else "# Benchmarks\n"
-    if MARK_BEGIN in old and MARK_END in old:
+    has_section = MARK_BEGIN in old and MARK_END in old.split(MARK_BEGIN, 1)[1]
+    parts = _parts(old.split(MARK_BEGIN, 1)[1].split(MARK_END, 1)[0]) if has_section else {}
+    title, _, _ = POLICY_PARTS[policy]
+    begin, end = _part_marks(policy)
+    parts[policy] = "\n".join([begin, title, "", f"Command: `{command}`", "", text, end])
+    lines = [
+        MARK_BEGIN,
+        "## BEV warp (`bench_warp.py`, issue 3)",
+        "",
+        "One run per memory policy, each written by its own command into its own part below (a run "
+        "replaces only its part): how large allocations get their pages moves every forward time here "
+        "(`docs/warp.md`). Raw results and plots: `results/<name>.json` and `.png`.",
+        "",
+    ]
+    for i, (_, pcommand, stem) in enumerate(POLICY_PARTS.values(), 1):
+        lines.append(f"{i}. `{pcommand}` → `results/{stem}.json`")
+    for pol, (ptitle, pcommand, _) in POLICY_PARTS.items():
+        lines += ["", parts.get(pol) or f"{ptitle}\n\nNot run yet: `{pcommand}`."]
+    lines.append(MARK_END)
+    section = "\n".join(lines)
+    if has_section:
         head, rest = old.split(MARK_BEGIN, 1)
-        _, tail = rest.split(MARK_END, 1)
-        new = head + section + tail
+        new = head + section + rest.split(MARK_END, 1)[1]
     else:
         new = old.rstrip("\n") + "\n\n" + section + "\n"
     _atomic_write(readme, new)
@@ -512,10 +561,12 @@ def main_from_args(args: argparse.Namespace, command: str) -> int:
     write = (not args.quick or args.write) and not args.no_write
     if write:
         out = args.out_dir or default_out_dir()
-        write_readme(out / "README.md", text, command)
-        _atomic_write(out / "results" / "bench_warp.json", json.dumps(results, indent=1) + "\n")
-        plot(results, out / "results" / "bench_warp.png")
-        print(f"\nwrote {out / 'README.md'}, {out / 'results' / 'bench_warp.json'} and bench_warp.png")
+        policy = run_policy()
+        stem = POLICY_PARTS[policy][2]
+        write_readme(out / "README.md", text, command, policy)
+        _atomic_write(out / "results" / f"{stem}.json", json.dumps(results, indent=1) + "\n")
+        plot(results, out / "results" / f"{stem}.png")
+        print(f"\nwrote {out / 'README.md'} (its {policy} part), {out / 'results' / stem}.json and .png")
     return 0
 
 

@@ -308,10 +308,13 @@ class TestBevWarp:
             (1, 64, 6, torch.bfloat16),  # blocks of 32 two-byte values
         ],
     )
-    def test_tiled_transpose_is_a_transpose(self, B, K, R, dtype):
+    @pytest.mark.parametrize("chunk_images", [None, 1, 2])  # one chunk; per image; 2 + a remainder
+    def test_tiled_transpose_is_a_transpose(self, B, K, R, dtype, chunk_images, monkeypatch):
         x = torch.randn(B, K, R).to(dtype)
         x.view(-1)[::7] = float("nan")  # copies move bits: non-finite values stay where they are
         x.view(-1)[3::11] = float("inf")
+        if chunk_images is not None:
+            monkeypatch.setattr(W_, "_CHUNK_BYTES", chunk_images * K * R * x.element_size())
         got = W_._transpose_rows(x, B, R, K)
         expect = x.transpose(1, 2)
         assert got.is_contiguous() and got.shape == (B, R, K)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
+import json
+
+import pytest
 import torch
 
 from sdca_models import benchmarks_warp as bw
@@ -61,3 +65,42 @@ def test_targets_verdicts_follow_the_ratios():
     assert "1.67× (met)" in text  # 100 / 60 within 2
     assert "4.00×" in text  # the floor's bound: 240 / 60
     assert "forward 2.50×" in text and "forward+backward 3.57×" in text  # 200 / 80, 1000 / 280
+
+
+def test_readme_parts_per_memory_policy(tmp_path):
+    # Each policy's run replaces only its own part; text outside the section is kept; an old
+    # single-run section is replaced by the two-part layout.
+    readme = tmp_path / "README.md"
+    readme.write_text(
+        f"# Benchmarks\n\nintro\n\n{bw.MARK_BEGIN}\nold single run\n{bw.MARK_END}\n\n### Notes\nkept\n"
+    )
+    bw.write_readme(readme, "RETAIN TABLE 1", "cmd-r", "retain")
+    s = readme.read_text()
+    assert "old single run" not in s and "RETAIN TABLE 1" in s and "Command: `cmd-r`" in s
+    assert "Not run yet: `SDCA_MALLOC=system python benchmarks/bench_warp.py`." in s
+    assert s.startswith("# Benchmarks\n\nintro\n\n") and s.endswith("### Notes\nkept\n")
+    bw.write_readme(readme, "SYSTEM TABLE", "cmd-s", "system")
+    bw.write_readme(readme, "RETAIN TABLE 2", "cmd-r2", "retain")
+    s = readme.read_text()
+    assert "RETAIN TABLE 1" not in s and "RETAIN TABLE 2" in s and "SYSTEM TABLE" in s
+    assert s.index("RETAIN TABLE 2") < s.index("SYSTEM TABLE") < s.index("### Notes")
+    assert s.count(bw.MARK_BEGIN) == 1 and s.count("<!-- bench_warp:system:begin -->") == 1
+    with pytest.raises(ValueError, match="policy must be one of"):
+        bw.write_readme(readme, "x", "c", "hugepages")
+
+
+def test_results_are_named_for_the_run_policy(tmp_path, monkeypatch):
+    # A run under glibc's default must not overwrite the retained-heap run's JSON and plot.
+    fake = {"machine": {}, "workloads": {}}
+    monkeypatch.setattr(bw, "run", lambda **kw: fake)
+    monkeypatch.setattr(bw, "table", lambda r: "TABLE")
+    monkeypatch.setattr(bw, "plot", lambda r, path: path.write_bytes(b"png"))
+    args = argparse.Namespace(threads=None, quick=False, workloads=None, write=False, no_write=False)
+    args.out_dir = tmp_path
+    for retaining, stem in ((False, "bench_warp_system"), (True, "bench_warp")):
+        monkeypatch.setattr(bw.allocator, "retaining", lambda r=retaining: r)
+        assert bw.main_from_args(args, "cmd") == 0
+        assert json.loads((tmp_path / "results" / f"{stem}.json").read_text()) == fake
+        assert (tmp_path / "results" / f"{stem}.png").exists()
+    s = (tmp_path / "README.md").read_text()
+    assert s.count("TABLE") == 2 and "Not run yet" not in s
