@@ -30,6 +30,7 @@ Usage: ``python benchmarks/bench_warp.py [--quick] [--no-write]`` or ``sdca benc
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -243,11 +244,43 @@ def time_blocks(
     }
 
 
+#: Lines the profiler's C++ side (libkineto) writes to stderr on every start and stop, whatever
+#: KINETO_LOG_LEVEL says.
+_PROFILER_NOISE = ("USDT:", "STAGE:")
+
+
+@contextlib.contextmanager
+def _quiet_profiler_log():
+    """Capture file descriptor 2 while profiling and pass on every line but libkineto's chatter."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no real stderr (an embedded interpreter): nothing to filter
+        yield
+        return
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            kept = [
+                ln
+                for ln in sink.read().decode(errors="replace").splitlines(True)
+                if not ln.startswith(_PROFILER_NOISE)
+            ]
+            if kept:
+                sys.stderr.write("".join(kept))
+
+
 def forward_peak_bytes(fn: Callable[[], object]) -> int:
     """Peak extra bytes held by the CPU allocator while ``fn`` runs (profiler memory records)."""
     from torch.profiler import ProfilerActivity, profile
 
-    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+    with _quiet_profiler_log(), profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
         out = fn()
         del out
     fd, path = tempfile.mkstemp(suffix=".json")

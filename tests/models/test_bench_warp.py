@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 
 import pytest
 import torch
@@ -104,3 +105,15 @@ def test_results_are_named_for_the_run_policy(tmp_path, monkeypatch):
         assert (tmp_path / "results" / f"{stem}.png").exists()
     s = (tmp_path / "README.md").read_text()
     assert s.count("TABLE") == 2 and "Not run yet" not in s
+
+
+def test_peak_memory_and_the_profilers_stderr(capfd):
+    # The profiler's own start/stop lines are dropped; anything else written meanwhile comes through.
+    def fn():
+        os.write(2, b"USDT:2026 profiler_start\nkept line\n")
+        return torch.ones(1 << 20)  # 4 MiB, held until fn's result is dropped
+
+    peak = bw.forward_peak_bytes(fn)
+    err = capfd.readouterr().err
+    assert peak >= 4 * 2**20
+    assert "kept line" in err and "USDT" not in err and "STAGE" not in err
