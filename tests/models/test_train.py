@@ -14,6 +14,7 @@ import torch
 from sdca_models.checkpoint import load_checkpoint
 from sdca_models.cli import main as cli_main
 from sdca_models.config import (
+    VAL_KEYS,
     ConfigError,
     TrainConfig,
     apply_overrides,
@@ -272,6 +273,11 @@ class TestTinyRun:
             bev_w = 0.0 if r["stage"] == "pretrain" else w.bev
             total = bev_w * r["bev"] + w.head * r["head"] + w.feet * r["feet"] + w.pose * r["pose"]
             assert r["loss"] == pytest.approx(total, rel=1e-5)
+        # checkpoint.best_metric may name exactly the keys validation logs (config.VAL_KEYS is spelled out
+        # so that the config loads without torch): a renamed loss term or metric must fail here.
+        for r in epochs:
+            assert {k[4:] for k in r if k.startswith("val/")} == set(VAL_KEYS)
+        assert VAL_KEYS[: len(LOSS_TERMS)] == LOSS_TERMS
         with (out / "steps.csv").open() as fh:
             assert len(list(csv.DictReader(fh))) == 15
         with (out / "epochs.csv").open() as fh:
