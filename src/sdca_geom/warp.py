@@ -158,18 +158,33 @@ def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
 
 
 class _PixelRows(torch.autograd.Function):
-    """Contiguous NCHW ``(B, C, H, W)`` -> ``(B·H·W, C)`` pixel rows, and the transpose back for grads."""
+    """Contiguous NCHW ``(B, C, H, W)`` -> ``(B·H·W, C)`` pixel rows; the backward is :class:`_Planes`."""
 
     @staticmethod
     def forward(ctx, x: Tensor) -> Tensor:
         B, C, H, W = x.shape
         ctx.shape = (B, C, H, W)
-        return _transpose_rows(x, B, H * W, C).view(B * H * W, C)
+        return _transpose_rows(x.contiguous(), B, H * W, C).view(B * H * W, C)
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> Tensor:
-        B, C, H, W = ctx.shape
-        return _transpose_rows(grad.contiguous(), B, C, H * W).view(B, C, H, W)
+        return _Planes.apply(grad, ctx.shape)
+
+
+class _Planes(torch.autograd.Function):
+    """``(B·H·W, C)`` pixel rows -> NCHW ``(B, C, H, W)``: the inverse of :class:`_PixelRows`.
+
+    Each is the other's backward, so gradients of gradients (``create_graph=True``) pass through both.
+    """
+
+    @staticmethod
+    def forward(ctx, rows: Tensor, shape: tuple[int, int, int, int]) -> Tensor:
+        B, C, H, W = shape
+        return _transpose_rows(rows.contiguous(), B, C, H * W).view(B, C, H, W)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        return _PixelRows.apply(grad), None
 
 
 def _pixel_rows(features: Tensor) -> Tensor:
@@ -185,6 +200,89 @@ def _pixel_rows(features: Tensor) -> Tensor:
     if features.is_contiguous() and features.device.type == "cpu":
         return _PixelRows.apply(features)
     return rows.reshape(B * H * W, C).contiguous()
+
+
+class _TableGrad(torch.autograd.Function):
+    """Identity on the gathered rows; its backward gives the table's gradient (the gather's scatter).
+
+    ``embedding_bag``'s own table gradient sorts the taps and then adds one scaled output-gradient row
+    per tap (an ``axpy`` of ``C`` values each): 105 ms of the BEV-Net workload's backward, 6.5 ms of the
+    small case's. The same sum is a gather too: sorted by table row, the taps of each row form a bag of
+    output-gradient rows with the taps' weights, so the forward kernel computes it (48 and 2.4 ms,
+    identical values; ``docs/warp.md``). The tap weights' gradient stays with ``embedding_bag``.
+    """
+
+    @staticmethod
+    def forward(ctx, out: Tensor, table: Tensor, idx: Tensor, wts: Tensor) -> Tensor:
+        ctx.save_for_backward(idx, wts)
+        ctx.rows = table.shape[0]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        idx, wts = ctx.saved_tensors
+        grad_table = None
+        if ctx.needs_input_grad[1]:
+            flat = idx.reshape(-1)
+            rows, order = torch.sort(flat, stable=True)  # stable: a fixed summation order per row
+            taps = idx.shape[1]
+            bags = torch.div(order, taps, rounding_mode="floor").to(flat.dtype)
+            counts = torch.bincount(rows, minlength=ctx.rows)
+            offsets = torch.zeros(ctx.rows, dtype=flat.dtype, device=flat.device)
+            torch.cumsum(counts[:-1], 0, out=offsets[1:])
+            grad_table = F.embedding_bag(
+                bags, grad.contiguous(), offsets, mode="sum", per_sample_weights=wts.reshape(-1)[order]
+            )
+        return grad, grad_table, None, None
+
+
+class _WeightGradGuard(torch.autograd.Function):
+    """Identity on the tap weights that keeps unsupported second derivatives loud.
+
+    The gather runs on the detached table (its table gradient is :class:`_TableGrad`'s), so the weights'
+    gradient, ``<grad_out, tap row>``, would look constant in the table to a second differentiation and
+    the cross term d(pose gradient)/d(features) would silently vanish. Under ``create_graph`` this adds
+    zeros that depend on the table and raise when differentiated.
+    """
+
+    @staticmethod
+    def forward(ctx, wts: Tensor, table: Tensor) -> Tensor:
+        ctx.save_for_backward(table)
+        return wts.view_as(wts)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        if torch.is_grad_enabled() and ctx.needs_input_grad[1]:
+            (table,) = ctx.saved_tensors
+            grad = grad + _SecondOrderError.apply(table, grad)
+        return grad, None
+
+
+class _SecondOrderError(torch.autograd.Function):
+    """Zeros shaped like ``like`` that depend on ``table``; differentiating them raises."""
+
+    @staticmethod
+    def forward(ctx, table: Tensor, like: Tensor) -> Tensor:
+        return torch.zeros_like(like)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        raise RuntimeError(
+            "bev_warp: the second derivative of the pose gradient with respect to the features is not "
+            "supported (embedding_bag's per-sample-weights gradient is differentiable once); second "
+            "derivatives through the feature gradient are"
+        )
+
+
+def _gather(idx: Tensor, table: Tensor, wts: Tensor) -> Tensor:
+    """``embedding_bag(idx, table, per_sample_weights=wts)``; the table gradient by :class:`_TableGrad`."""
+    if not (table.requires_grad and torch.is_grad_enabled()):
+        return F.embedding_bag(idx, table, mode="sum", per_sample_weights=wts)
+    if wts.requires_grad:
+        wts = _WeightGradGuard.apply(wts, table)
+    out = F.embedding_bag(idx, table.detach(), mode="sum", per_sample_weights=wts)
+    # wts itself, not detached: under create_graph the table gradient stays differentiable in the pose.
+    return _TableGrad.apply(out, table, idx, wts)
 
 
 def _sample(
@@ -213,7 +311,7 @@ def _sample(
     idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)
     wts = torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
     table = _pixel_rows(features)
-    out = F.embedding_bag(idx, table, mode="sum", per_sample_weights=wts)
+    out = _gather(idx, table, wts)
     return out.view(B, M, Hd, Wd, C).permute(0, 1, 4, 2, 3)
 
 

@@ -348,6 +348,65 @@ class TestBevWarp:
         expect = g.bev_warp(f.contiguous(memory_format=torch.channels_last), **cam, plane_heights=(0.0, 1.5))
         assert torch.equal(out, expect)
 
+    @pytest.mark.parametrize("dtype", [f64, torch.float32])
+    def test_table_gradient_equals_embedding_bags_own(self, dtype):
+        # _gather computes the table's gradient as a gather over the taps sorted by row; it must equal
+        # embedding_bag's own backward and a brute-force scatter (repeated rows, unused rows, weight 0).
+        gen = torch.Generator().manual_seed(3)
+        table = torch.randn(40, 5, dtype=dtype, generator=gen)
+        idx = torch.randint(0, 30, (200, 4), generator=gen, dtype=torch.int32)  # rows 30-39 unused
+        w = torch.rand(200, 4, dtype=dtype, generator=gen) * (torch.rand(200, 4, generator=gen) > 0.2)
+        gout = torch.randn(200, 5, dtype=dtype, generator=gen)
+        t1, w1 = table.clone().requires_grad_(), w.clone().requires_grad_()
+        (W_._gather(idx, t1, w1) * gout).sum().backward()
+        t2, w2 = table.clone().requires_grad_(), w.clone().requires_grad_()
+        (F.embedding_bag(idx, t2, mode="sum", per_sample_weights=w2) * gout).sum().backward()
+        brute = torch.zeros_like(table).index_add_(
+            0, idx.reshape(-1).long(), (w[..., None] * gout[:, None]).reshape(-1, 5)
+        )
+        tol = dict(rtol=0, atol=1e-12 if dtype == f64 else 1e-5)
+        torch.testing.assert_close(t1.grad, t2.grad, **tol)
+        torch.testing.assert_close(t1.grad, brute, **tol)
+        assert torch.equal(w1.grad, w2.grad) and not t1.grad[30:].any()
+
+    @pytest.mark.parametrize("channels_last", [False, True])
+    def test_second_derivatives_through_the_feature_gradient(self, channels_last):
+        # d/dh <v, dL/df> and d2L/dh2 (float64 autograd with create_graph) against central differences;
+        # the cross term d(dL/dh)/df is not supported and must raise, not silently vanish.
+        gen = torch.Generator().manual_seed(5)
+        f0 = torch.randn(2, 3, 12, 16, dtype=f64, generator=gen)
+        if channels_last:
+            f0 = f0.contiguous(memory_format=torch.channels_last)
+        v = torch.randn(2, 3, 12, 16, dtype=f64, generator=gen)
+        gout = torch.randn(2, 2, 3, 12, 16, dtype=f64, generator=gen)
+        th = torch.tensor([0.6, 0.8], dtype=f64)
+        warp = lambda f, h: g.bev_warp(f, h, th, 14.0, 14.0, plane_heights=(0.0, 1.5))
+
+        def mixed(h):
+            f = f0.clone().requires_grad_()
+            (gf,) = torch.autograd.grad((warp(f, h) * gout).sum(), f, create_graph=True)
+            return (gf * v).sum()
+
+        def pose(h):
+            (gh,) = torch.autograd.grad((warp(f0, h) * gout).sum(), h, create_graph=True)
+            return gh.sum()
+
+        h0, eps = torch.tensor([5.0, 7.0], dtype=f64), 1e-6
+        for fn in (mixed, pose):
+            h = h0.clone().requires_grad_()
+            (d,) = torch.autograd.grad(fn(h), h)
+            e = torch.eye(2, dtype=f64) * eps
+            fd = [
+                (fn((h0 + e[i]).requires_grad_()) - fn((h0 - e[i]).requires_grad_())) / (2 * eps)
+                for i in range(2)
+            ]
+            torch.testing.assert_close(d, torch.stack(fd).detach(), rtol=1e-5, atol=1e-7)
+        f = f0.clone().requires_grad_()
+        h = h0.clone().requires_grad_()
+        (gh,) = torch.autograd.grad((warp(f, h) * gout).sum(), h, create_graph=True)
+        with pytest.raises(RuntimeError, match="second derivative of the pose gradient"):
+            torch.autograd.grad(gh.sum(), f)
+
     def test_half_precision_features(self):
         f = torch.randn(1, 4, 12, 16)
         cam = _cam(1, dtype=torch.float32, scale=1 / 32)

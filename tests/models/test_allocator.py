@@ -16,7 +16,7 @@ from sdca_models import allocator
 
 glibc = pytest.mark.skipif(allocator._mallopt() is None, reason="the policy acts on glibc only")
 
-# Minor page faults of each of 16 allocate-fill-free rounds of a 64 MiB tensor (16384 pages of 4 KiB).
+# Minor page faults of each of 24 allocate-fill-free rounds of a 64 MiB tensor (16384 pages of 4 KiB).
 _PROBE = textwrap.dedent(
     """
     import resource, sys, torch
@@ -24,7 +24,7 @@ _PROBE = textwrap.dedent(
     if sys.argv[1] != "none":
         allocator.configure(sys.argv[1])
     faults = []
-    for _ in range(16):
+    for _ in range(24):
         before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         t = torch.empty(16 << 20, dtype=torch.float32).fill_(1.0)
         del t
@@ -55,8 +55,8 @@ def test_retain_reuses_freed_pages_and_system_does_not():
         assert all(f > pages // 2 for f in _faults_per_round(policy)[4:]), policy
     # Retained: after a few rounds the tensor lands on pages already faulted in. (PyTorch's 64-byte
     # posix_memalign asks for a little more than a freed block of the same size holds, so glibc 2.36
-    # takes fresh heap until freed neighbours coalesce: up to ~8 rounds here.)
-    assert sum(_faults_per_round("retain")[12:]) < pages // 20
+    # takes fresh heap until freed neighbours coalesce: 9 or 14 rounds here, then none in 6 probes of 40.)
+    assert sum(_faults_per_round("retain")[18:]) < pages // 20
 
 
 @glibc
