@@ -501,7 +501,9 @@ def bev_warp(
     the horizon, or on a plane at or above the camera.
 
     Differentiable in ``features``, ``height``, ``pitch``, ``fu``, ``fv``, ``uc``, ``vc`` and tensor
-    ``plane_heights`` (exact autograd; double backward is not supported by the gather). Finite for any
+    ``plane_heights`` (exact autograd). Second derivatives (``create_graph=True``) are exact through the
+    feature gradient (e.g. d/dθ of ∂L/∂features) and for the pose gradient in the pose; the cross term
+    d(∂L/∂pose)/d(features) raises ``RuntimeError`` (``docs/warp.md``). Finite for any
     finite pose: the pitch is clamped into ``[PITCH_MIN, π/2]`` and the height to ``≥ HEIGHT_MIN``, and
     the gradient of a clamped value is zero.
 
