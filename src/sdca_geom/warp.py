@@ -15,8 +15,9 @@ the feature map is read there with bilinear interpolation. Conventions (``docs/w
 
 The fast path is a 4-tap gather over the features' pixel rows (channels-last: a view, NCHW: a tiled
 transposed copy), :func:`torch.nn.functional.embedding_bag` with per-tap bilinear weights, which
-reads each tap's ``C`` contiguous values and writes every output value once; autograd through it is exact
-for the features and, through the tap weights, for the sampling coordinates and hence the pose. The
+reads each tap's ``C`` contiguous values and writes every output value once. Its gradient is exact: for
+the features a gather over the taps sorted by table row (:class:`_TableGrad`), for the sampling
+coordinates and hence the pose through the tap weights. The
 separable structure of ``_I H_B`` (image row and depth depend on the BEV row only) keeps the row
 quantities ``W_B`` times smaller than the pixel grid. Results are views with channels-last strides
 (physically ``(B, M, H_B, W_B, C)``). Design and measurements: ``docs/warp.md``.
