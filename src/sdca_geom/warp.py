@@ -49,9 +49,11 @@ __all__ = [
     "HEAD_PLANE_HEIGHTS",
     "HEIGHT_MIN",
     "BEVTransform",
+    "BEVWarpPlan",
     "GroupBEVTransform",
     "bev_roi_mask",
     "bev_warp",
+    "bev_warp_plan",
     "image_warp",
     "warp_homography",
 ]
@@ -286,6 +288,49 @@ def _gather(idx: Tensor, table: Tensor, wts: Tensor) -> Tensor:
     return _TableGrad.apply(out, table, idx, wts)
 
 
+def _coords(
+    X: Tensor, Y: Tensor, w: Tensor, size: tuple[int, int], grad_dtype: torch.dtype, min_depth: float = 0.0
+) -> tuple[Tensor, Tensor]:
+    """Source coordinates ``(X / w, Y / w)`` clamped into ``[-1, W] × [-1, H]``; -1 where ``w ≤ min_depth``.
+
+    Clamping keeps the integer conversion in range; pixels not in front go to -1, where both taps are
+    outside. X and Y are finite (checked homographies), so no NaN can arise.
+    """
+    H, W = size
+    thr = max(float(min_depth), _depth_floor(grad_dtype))
+    front = w > thr
+    w_safe = torch.where(front, w, 1.0)
+    u = torch.where(front, X / w_safe, -1.0).clamp(-1, W)
+    v = torch.where(front, Y / w_safe, -1.0).clamp(-1, H)
+    return u, v
+
+
+def _tap_table(
+    u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype
+) -> tuple[Tensor, Tensor]:
+    """``(N, 4)`` row indices into the ``(B·H·W, C)`` pixel table and bilinear weights in ``dtype``.
+
+    ``u``: ``(B, M, H_d, W_d)``; ``v``: the same or row-shaped ``(B, M, H_d, 1)``. ``N = B·M·H_d·W_d``.
+    """
+    H, W = size
+    itype = torch.int32 if B * H * W < 2**31 else torch.int64
+    (u0, u1), (wu0, wu1) = _taps(u, W, dtype, itype)
+    (v0, v1), (wv0, wv1) = _taps(v, H, dtype, itype)
+    base = torch.arange(B, device=u.device, dtype=itype).view(B, 1, 1, 1) * (H * W)
+    r0, r1 = v0 * W + base, v1 * W + base  # row-shaped in the separable case
+    # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
+    idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)
+    wts = torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
+    return idx, wts
+
+
+def _gather_rows(features: Tensor, idx: Tensor, wts: Tensor, dsize: tuple[int, int]) -> Tensor:
+    """The gather of ``features (B, C, H, W)`` at the taps: ``(B, M, C, H_d, W_d)``, channels-last strides."""
+    B, C = features.shape[:2]
+    out = _gather(idx, _pixel_rows(features), wts)
+    return out.view(B, -1, *dsize, C).permute(0, 1, 4, 2, 3)
+
+
 def _sample(
     features: Tensor, X: Tensor, Y: Tensor, w: Tensor, grad_dtype: torch.dtype, min_depth: float = 0.0
 ) -> Tensor:
@@ -294,26 +339,10 @@ def _sample(
     ``X``: ``(B, M, H_d, W_d)``; ``Y, w``: the same or row-shaped ``(B, M, H_d, 1)``; geometry dtype.
     Returns ``(B, M, C, H_d, W_d)`` in the dtype of ``features``, a view of ``(B, M, H_d, W_d, C)``.
     """
-    B, C, H, W = features.shape
-    _, M, Hd, Wd = X.shape
-    thr = max(float(min_depth), _depth_floor(grad_dtype))
-    front = w > thr
-    w_safe = torch.where(front, w, 1.0)
-    # Clamping to [-1, size] keeps the integer conversion in range; pixels not in front go to -1, where
-    # both taps are outside. X and Y are finite (checked homographies), so no NaN can arise.
-    u = torch.where(front, X / w_safe, -1.0).clamp(-1, W)
-    v = torch.where(front, Y / w_safe, -1.0).clamp(-1, H)
-    itype = torch.int32 if B * H * W < 2**31 else torch.int64
-    (u0, u1), (wu0, wu1) = _taps(u, W, features.dtype, itype)
-    (v0, v1), (wv0, wv1) = _taps(v, H, features.dtype, itype)
-    base = torch.arange(B, device=X.device, dtype=itype).view(B, 1, 1, 1) * (H * W)
-    r0, r1 = v0 * W + base, v1 * W + base  # row-shaped in the separable case
-    # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
-    idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)
-    wts = torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
-    table = _pixel_rows(features)
-    out = _gather(idx, table, wts)
-    return out.view(B, M, Hd, Wd, C).permute(0, 1, 4, 2, 3)
+    B, _, H, W = features.shape
+    u, v = _coords(X, Y, w, (H, W), grad_dtype, min_depth)
+    idx, wts = _tap_table(u, v, B, (H, W), features.dtype)
+    return _gather_rows(features, idx, wts, tuple(X.shape[2:]))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -343,7 +372,7 @@ def _geometry_dtype(device: torch.device) -> torch.dtype:
 
 
 def _camera(
-    features: Tensor,
+    features: Tensor | None,
     height: ArgLike,
     pitch: ArgLike,
     fu: ArgLike,
@@ -364,18 +393,18 @@ def _camera(
         "vc": H / 2.0 if vc is None else vc,
     }
     extra: dict[str, object] = {}
-    if features.dtype not in _REDUCED:
+    if features is not None and features.dtype not in _REDUCED:
         # float32/float64 features fix the geometry dtype: a camera in another dtype is rejected rather
         # than silently promoted. Half-precision features are sampled with float32 (or float64) geometry.
         extra["features"] = features
     if isinstance(plane_heights, Tensor):
         extra["plane_heights"] = plane_heights
     tensors, batch = camera_tensors(named, extra)
-    B = features.shape[0]
+    B = batch if features is None else features.shape[0]
     if batch not in (1, B):
         raise ValueError(f"features have batch size {B} but the camera arguments have batch size {batch}")
     cdt = tensors[0].dtype
-    gdt = _geometry_dtype(features.device)
+    gdt = _geometry_dtype(tensors[0].device if features is None else features.device)
     h, th, fu_, fv_, uc_, vc_ = (t.to(gdt).expand(B) for t in tensors)
     check_finite(height=h, pitch=th, fu=fu_, fv=fv_, uc=uc_, vc=vc_)
     # vc > 0 keeps the BEV scale s = (2 vc / H_B) h / (sin θ (vc cos θ + fv sin θ)) finite and positive.
@@ -481,6 +510,26 @@ def warp_homography(
     return out[:, 0] if single else out
 
 
+def _bev_geometry(features: Tensor | None, image_size: tuple[int, int], size: tuple[int, int], camera):
+    """The checked camera's projected BEV grid ``(X, Y, w)`` and the gradient dtype, for :func:`bev_warp`.
+
+    ``camera`` is ``(height, pitch, fu, fv, uc, vc, plane_heights)``; ``features`` (or ``None``) fixes the
+    dtype and batch as in :func:`_camera`.
+    """
+    height, pitch, fu, fv, uc, vc, plane_heights = camera
+    if isinstance(plane_heights, int | float) and not isinstance(plane_heights, bool):
+        plane_heights = (float(plane_heights),)
+    cdt, h, th, fu_, fv_, uc_, vc_, ph = _camera(
+        features, height, pitch, fu, fv, uc, vc, plane_heights, image_size
+    )
+    if ph.dim() == 2 and ph.shape[1] == 0:
+        raise ValueError("plane_heights must hold at least one plane height, got an empty group")
+    Hm = _ihb(h, th, fu_, fv_, uc_, vc_, ph, size)
+    _check_matrices(Hm)
+    X, Y, w = _project(Hm, size)
+    return X, Y, w, cdt
+
+
 def bev_warp(
     features: Tensor,
     height: ArgLike,
@@ -537,17 +586,124 @@ def bev_warp(
     """
     features = _check_features(features)
     size = (features.shape[2], features.shape[3]) if bev_size is None else bev_size_tuple(bev_size)
-    if isinstance(plane_heights, int | float) and not isinstance(plane_heights, bool):
-        plane_heights = (float(plane_heights),)
-    cdt, h, th, fu_, fv_, uc_, vc_, ph = _camera(
-        features, height, pitch, fu, fv, uc, vc, plane_heights, tuple(features.shape[2:])
-    )
-    if ph.dim() == 2 and ph.shape[1] == 0:
-        raise ValueError("plane_heights must hold at least one plane height, got an empty group")
-    Hm = _ihb(h, th, fu_, fv_, uc_, vc_, ph, size)
-    _check_matrices(Hm)
-    X, Y, w = _project(Hm, size)
+    camera = (height, pitch, fu, fv, uc, vc, plane_heights)
+    X, Y, w, cdt = _bev_geometry(features, tuple(features.shape[2:]), size, camera)
     return _sample(features, X, Y, w, cdt)
+
+
+class BEVWarpPlan:
+    r"""The sampling taps of :func:`bev_warp` for fixed cameras, made once by :func:`bev_warp_plan`.
+
+    ``plan(features)`` equals ``bev_warp(features, height, pitch, ..., plane_heights, bev_size)``
+    exactly, for the cameras the plan was made with, but skips the geometry: a fixed (surveillance)
+    camera warping many frames pays only the gather. A plan of one camera applies to any batch of
+    frames; a plan of ``B`` cameras to batches of ``B``. Differentiable in ``features`` only: the camera
+    is fixed (tensors in it are detached). The taps are computed on the first call with features of a
+    dtype, as :func:`bev_warp` computes them for that dtype, and kept.
+
+    Attributes:
+        image_size: ``(H, W)`` of the feature maps it takes. bev_size: ``(H_B, W_B)`` of its output.
+        batch: the number of cameras. num_planes: ``M``. device: where its tensors live.
+    """
+
+    def __init__(
+        self,
+        image_size: tuple[int, int],
+        bev_size: tuple[int, int],
+        camera: tuple,
+        device: torch.device | str | None = None,
+    ) -> None:
+        self.image_size, self.bev_size = image_size, bev_size
+        tensors = [c for c in camera if isinstance(c, Tensor)]
+        dev = torch.device(device) if device is not None else (tensors[0].device if tensors else None)
+        self._camera = tuple(
+            c.detach().to(dev) if isinstance(c, Tensor) and dev is not None else c for c in camera
+        )
+        # Checked now; the geometry in the camera's own dtype serves half-precision features.
+        X, Y, w, cdt = _bev_geometry(None, image_size, bev_size, self._camera)
+        self._device = dev if dev is not None else X.device
+        self.batch, self.num_planes = X.shape[:2]
+        self._own = (X.to(self._device), Y.to(self._device), w.to(self._device), cdt)
+        self._taps: dict[torch.dtype, tuple[Tensor, Tensor]] = {}
+
+    @property
+    def device(self) -> torch.device:
+        return self._device
+
+    def to(self, device: torch.device | str) -> BEVWarpPlan:
+        """The same plan on ``device`` (its taps are computed there on first use)."""
+        return BEVWarpPlan(self.image_size, self.bev_size, self._camera, device)
+
+    def _taps_for(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        taps = self._taps.get(dtype)
+        if taps is None:
+            if dtype in _REDUCED:
+                X, Y, w, cdt = self._own
+            else:  # float32/float64 features fix the camera's dtype in bev_warp: the same here
+                probe = torch.empty(self.batch, 0, *self.image_size, dtype=dtype, device=self.device)
+                X, Y, w, cdt = _bev_geometry(probe, self.image_size, self.bev_size, self._camera)
+            u, v = _coords(X, Y, w, self.image_size, cdt)
+            taps = self._taps[dtype] = _tap_table(u, v, self.batch, self.image_size, dtype)
+        return taps
+
+    def __call__(self, features: Tensor) -> Tensor:
+        """``(B, C, H, W)`` features → ``(B, M, C, H_B, W_B)``, channels-last strides, as :func:`bev_warp`."""
+        features = _check_features(features)
+        B = features.shape[0]
+        if tuple(features.shape[2:]) != self.image_size:
+            raise ValueError(
+                f"features must have spatial size {self.image_size} (the plan's image_size), "
+                f"got {tuple(features.shape[2:])}"
+            )
+        if self.batch not in (1, B):
+            raise ValueError(f"features have batch size {B} but the plan was made for {self.batch} cameras")
+        if features.device != self.device:
+            raise ValueError(f"features are on {features.device} but the plan is on {self.device}")
+        with torch.no_grad():
+            idx, wts = self._taps_for(features.dtype)
+            if self.batch != B:  # one camera, B frames: the same taps in each frame's block of pixel rows
+                H, W = self.image_size
+                offsets = torch.arange(B, device=idx.device, dtype=idx.dtype).view(B, 1, 1) * (H * W)
+                idx = (idx.unsqueeze(0) + offsets).view(-1, 4)
+                wts = wts.unsqueeze(0).expand(B, *wts.shape).reshape(-1, 4)
+        return _gather_rows(features, idx, wts, self.bev_size)
+
+    def __repr__(self) -> str:
+        return (
+            f"BEVWarpPlan(batch={self.batch}, num_planes={self.num_planes}, image_size={self.image_size}, "
+            f"bev_size={self.bev_size}, device={self.device})"
+        )
+
+
+def bev_warp_plan(
+    image_size: tuple[int, int],
+    height: ArgLike,
+    pitch: ArgLike,
+    fu: ArgLike,
+    fv: ArgLike,
+    uc: ArgLike | None = None,
+    vc: ArgLike | None = None,
+    plane_heights: object = (0.0,),
+    bev_size: tuple[int, int] | None = None,
+) -> BEVWarpPlan:
+    r"""Precompute :func:`bev_warp` for fixed cameras: ``bev_warp_plan(size, *cam)(f) == bev_warp(f, *cam)``.
+
+    The arguments are those of :func:`bev_warp` with ``features`` replaced by its spatial size
+    ``image_size = (H, W)`` (intrinsics in pixels of that map; ``uc, vc`` default to ``W / 2, H / 2``),
+    checked (and clamped) as there, now.
+
+    Returns:
+        A :class:`BEVWarpPlan`: call it on ``(B, C, H, W)`` features of any floating dtype.
+
+    Example:
+        >>> plan = bev_warp_plan((48, 64), 8.0, 0.6, 56.0, 56.0, plane_heights=HEAD_PLANE_HEIGHTS)
+        >>> f = torch.randn(4, 16, 48, 64)
+        >>> torch.equal(plan(f), bev_warp(f, 8.0, 0.6, 56.0, 56.0, plane_heights=HEAD_PLANE_HEIGHTS))
+        True
+    """
+    isize = bev_size_tuple(image_size, name="image_size")
+    size = isize if bev_size is None else bev_size_tuple(bev_size)
+    return BEVWarpPlan(isize, size, (height, pitch, fu, fv, uc, vc, plane_heights))
 
 
 def image_warp(

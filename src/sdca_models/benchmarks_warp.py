@@ -61,6 +61,7 @@ PLANES = (*g.HEAD_PLANE_HEIGHTS, 0.0)
 OURS = "sdca bev_warp"
 FLOOR = "memory floor (alloc + fill)"
 OURS_CL = "sdca bev_warp, channels-last input"
+OURS_PLAN = "sdca bev_warp_plan (camera fixed, taps precomputed)"
 GS_CAT = "grid_sample, grids concatenated"
 GS_CL = "grid_sample, grids concatenated, channels-last input"
 GS_EXP = "grid_sample, input expanded"
@@ -180,6 +181,9 @@ def methods(p: dict) -> dict[str, dict[str, Callable[[], object]]]:
     out[OURS] = both(_ours, x0, h, th)
     out[GS_CAT] = both(_gs_cat, x0, p["grid"])
     out[OURS_CL] = both(_ours, xcl, h, th)
+    # Like grid_sample's precomputed grid: the camera fixed, only the gather per call (features' gradient).
+    plan = g.bev_warp_plan((H, W), h, th, cam.fu, cam.fv, cam.uc, cam.vc, plane_heights=PLANES)
+    out[OURS_PLAN] = both(lambda p_, x: plan(x), x0)
     out[GS_CL] = both(_gs_cat, xcl, p["grid"])
     out[GS_EXP] = both(_gs_exp, x0, p["grid"])
     out[KORNIA] = both(_kornia, x0, Minv)
@@ -427,7 +431,8 @@ def table(results: dict) -> str:
     lines += [
         "Ratios are each method's median time over `sdca bev_warp`'s (> 1: bev_warp is faster; for the "
         "memory floor < 1 is expected). Forward under `torch.no_grad`; fwd+bwd computes the gradients of the "
-        "features and of the pose (bev_warp), grid (grid_sample, naive) or matrices (kornia). "
+        "features and of the pose (bev_warp), grid (grid_sample, naive) or matrices (kornia); of the "
+        "features only for bev_warp_plan, whose camera is fixed. "
         "Kornia's warp has no depth test, hence its difference behind the camera. Forward peak: the PyTorch "
         "profiler's CPU allocator records (`profile_memory=True`), the most bytes held during the call minus "
         "those held before (inputs excluded, every output, temporary and kernel workspace included). "

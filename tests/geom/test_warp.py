@@ -452,6 +452,66 @@ class TestBevWarp:
 # ------------------------------------------------------------------------------------------------
 
 
+class TestBevWarpPlan:
+    @pytest.mark.parametrize("dtype", [f64, torch.float32, torch.bfloat16])
+    @pytest.mark.parametrize("channels_last", [False, True])
+    def test_equals_bev_warp_for_its_cameras(self, dtype, channels_last):
+        # Per-image cameras (3 cameras, 3 frames), explicit principal point, BEV size and (B, M) planes.
+        cam = _cam(3, dtype=torch.float32 if dtype == torch.bfloat16 else dtype, scale=1 / 32)
+        planes = torch.tensor([[0.0, 1.2], [0.0, 1.5], [0.3, 1.8]], dtype=cam["height"].dtype)
+        args = (cam["height"], cam["pitch"], cam["fu"], cam["fv"], 7.5, 6.5)
+        f = torch.randn(3, 5, 12, 16).to(dtype)
+        if channels_last:
+            f = f.contiguous(memory_format=torch.channels_last)
+        plan = g.bev_warp_plan((12, 16), *args, plane_heights=planes, bev_size=(10, 14))
+        expect = g.bev_warp(f, *args, plane_heights=planes, bev_size=(10, 14))
+        got = plan(f)
+        assert got.shape == (3, 2, 5, 10, 14) and got.dtype == dtype
+        assert torch.equal(got, expect) and torch.equal(plan(f), expect)  # the second call: kept taps
+        assert got.permute(0, 1, 3, 4, 2).is_contiguous()  # bev_warp's layout
+
+    def test_one_camera_applies_to_any_batch(self):
+        # A fixed camera, a batch of frames: equal to bev_warp with the camera broadcast to the batch.
+        plan = g.bev_warp_plan((12, 16), 6.0, 0.7, 14.0, 14.5, plane_heights=g.HEAD_PLANE_HEIGHTS)
+        assert (plan.batch, plan.num_planes, plan.image_size, plan.bev_size) == (1, 8, (12, 16), (12, 16))
+        for B in (1, 4):
+            f = torch.randn(B, 3, 12, 16)
+            expect = g.bev_warp(f, 6.0, 0.7, 14.0, 14.5, plane_heights=g.HEAD_PLANE_HEIGHTS)
+            assert torch.equal(plan(f), expect)
+        assert torch.equal(plan.to("cpu")(f), expect)
+        assert "BEVWarpPlan(batch=1, num_planes=8" in repr(plan)
+
+    def test_gradient_reaches_the_features_only(self):
+        cam = _cam(2, scale=1 / 32)
+        h = cam["height"].clone().requires_grad_()
+        plan = g.bev_warp_plan((12, 16), h, cam["pitch"], cam["fu"], cam["fv"], plane_heights=(0.0, 1.6))
+        f = torch.randn(2, 4, 12, 16, dtype=f64)
+        gout = torch.randn(2, 2, 4, 12, 16, dtype=f64)
+        x1, x2 = f.clone().requires_grad_(), f.clone().requires_grad_()
+        (plan(x1) * gout).sum().backward()
+        warp = g.bev_warp(x2, cam["height"], cam["pitch"], cam["fu"], cam["fv"], plane_heights=(0.0, 1.6))
+        (warp * gout).sum().backward()
+        assert torch.equal(x1.grad, x2.grad) and h.grad is None
+        assert gradcheck(lambda x: plan(x), (f[:, :2].clone().requires_grad_(),), eps=1e-6, atol=1e-8)
+
+    def test_exceptions(self):
+        plan = g.bev_warp_plan((12, 16), torch.tensor([5.0, 6.0]), 0.6, 14.0, 14.0)
+        with pytest.raises(ValueError, match=r"spatial size \(12, 16\)"):
+            plan(torch.randn(2, 3, 12, 15))
+        with pytest.raises(ValueError, match="made for 2 cameras"):
+            plan(torch.randn(3, 3, 12, 16))
+        with pytest.raises(TypeError, match="floating-point"):
+            plan(torch.zeros(2, 3, 12, 16, dtype=torch.int64))
+        with pytest.raises(ValueError, match="at least one plane height"):
+            g.bev_warp_plan((12, 16), 5.0, 0.6, 14.0, 14.0, plane_heights=())
+        with pytest.raises(ValueError, match="image_size"):
+            g.bev_warp_plan((12, 0), 5.0, 0.6, 14.0, 14.0)
+        with pytest.raises(ValueError, match="fu"):
+            g.bev_warp_plan((12, 16), 5.0, 0.6, -1.0, 14.0)
+        with pytest.raises(ValueError, match="height"):
+            g.bev_warp_plan((12, 16), float("nan"), 0.6, 14.0, 14.0)
+
+
 class TestWarpHomography:
     def test_identity_and_shift(self):
         x = torch.randn(2, 3, 7, 9, dtype=f64)

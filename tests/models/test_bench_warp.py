@@ -29,15 +29,15 @@ def test_every_method_computes_the_same_warp():
     # bev_warp on a small problem; Kornia differs only behind the camera, where it has no depth test.
     p = bw.make_problem(B=2, C=4, H=12, W=16)
     diffs = bw.check_agreement(p)
-    assert set(diffs) == {bw.OURS_CL, bw.GS_CAT, bw.GS_CL, bw.GS_EXP, bw.KORNIA, bw.NAIVE}
+    assert set(diffs) == {bw.OURS_CL, bw.OURS_PLAN, bw.GS_CAT, bw.GS_CL, bw.GS_EXP, bw.KORNIA, bw.NAIVE}
     for name, d in diffs.items():
         if name != bw.KORNIA:
             assert d < 2e-4, (name, d)
     ms = bw.methods(p)
     out = ms[bw.OURS]["fwd"]()
     assert out.shape == (2, p["M"], 4, 12, 16)
-    assert torch.equal(ms[bw.OURS_CL]["fwd"](), out)
-    for name in (bw.OURS, bw.OURS_CL, bw.GS_CAT):
+    assert torch.equal(ms[bw.OURS_CL]["fwd"](), out) and torch.equal(ms[bw.OURS_PLAN]["fwd"](), out)
+    for name in (bw.OURS, bw.OURS_CL, bw.OURS_PLAN, bw.GS_CAT):
         ms[name]["fb"]()  # forward+backward runs
 
 
