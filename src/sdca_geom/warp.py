@@ -660,7 +660,10 @@ class BEVWarpPlan:
         if features.device != self.device:
             raise ValueError(f"features are on {features.device} but the plan is on {self.device}")
         with torch.no_grad():
-            idx, wts = self._taps_for(features.dtype)
+            # Kept taps must be ordinary tensors even when first made in inference mode: a later call
+            # with autograd saves them for the backward.
+            with torch.inference_mode(False):
+                idx, wts = self._taps_for(features.dtype)
             if self.batch != B:  # one camera, B frames: the same taps in each frame's block of pixel rows
                 H, W = self.image_size
                 offsets = torch.arange(B, device=idx.device, dtype=idx.dtype).view(B, 1, 1) * (H * W)

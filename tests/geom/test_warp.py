@@ -481,6 +481,16 @@ class TestBevWarpPlan:
         assert torch.equal(plan.to("cpu")(f), expect)
         assert "BEVWarpPlan(batch=1, num_planes=8" in repr(plan)
 
+    def test_first_used_in_inference_mode_then_trained_through(self):
+        # Taps kept from an inference-mode call must still serve a call that autograd records.
+        plan = g.bev_warp_plan((12, 16), 6.0, 0.7, 14.0, 14.5, plane_heights=(0.0, 1.5))
+        with torch.inference_mode():
+            evaluated = plan(torch.randn(1, 3, 12, 16))  # B = 1: the kept taps are used as they are
+        x = torch.randn(1, 3, 12, 16, requires_grad=True)
+        plan(x).sum().backward()
+        assert evaluated.shape == (1, 2, 3, 12, 16)
+        assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
+
     def test_gradient_reaches_the_features_only(self):
         cam = _cam(2, scale=1 / 32)
         h = cam["height"].clone().requires_grad_()
