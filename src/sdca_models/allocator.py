@@ -10,7 +10,7 @@ PyTorch uses on GPUs, or a preloaded jemalloc/tcmalloc, do too).
 
 Measured on the 2-core Xeon (``benchmarks/README.md``, ``docs/training.md``): the paper's ``bevnet``
 trains 1.8x faster on the CPU (B = 8: 52 vs 97 s per step) and ``bevnet-small`` ~1.14x faster;
-``bev_warp``'s forward at the BEV-Net workload drops from ~150 ms to ~60 ms.
+``bev_warp``'s forward at the BEV-Net workload drops from ~160 ms to ~55 ms.
 
 Cost. Freed blocks are reused, not returned, so the peak resident memory grows: PyTorch allocates
 with ``posix_memalign(64)``, which asks glibc 2.36 for slightly more than a freed block of the same
