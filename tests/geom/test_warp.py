@@ -415,6 +415,18 @@ class TestBevWarp:
         expect = g.bev_warp(f, **cam, plane_heights=(0.0, 1.5))
         torch.testing.assert_close(out.float(), expect, atol=5e-2, rtol=2e-2)
 
+    @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+    def test_half_precision_gradient(self, dtype):
+        # The feature gradient (sorted-gather scatter) in half precision, against float32's.
+        cam = _cam(2, dtype=torch.float32, scale=1 / 32)
+        f = torch.randn(2, 16, 12, 16)
+        gout = torch.randn(2, 2, 16, 12, 16)
+        xh, x32 = f.to(dtype).requires_grad_(), f.clone().requires_grad_()
+        (g.bev_warp(xh, **cam, plane_heights=(0.0, 1.5)).float() * gout).sum().backward()
+        (g.bev_warp(x32, **cam, plane_heights=(0.0, 1.5)) * gout).sum().backward()
+        assert xh.grad.dtype == dtype
+        torch.testing.assert_close(xh.grad.float(), x32.grad, atol=6e-2, rtol=3e-2)
+
     def test_exceptions(self):
         f = torch.randn(2, 3, 12, 16)
         cam = _cam(2, dtype=torch.float32, scale=1 / 32)
