@@ -13,14 +13,14 @@ the feature map is read there with bilinear interpolation. Conventions (``docs/w
   :data:`HEIGHT_MIN` (gradients pass where the value was not clamped, as with :func:`torch.clamp`).
   Shapes, dtypes, sizes and non-finite values still raise.
 
-The fast path is a 4-tap gather over the features' pixel rows (channels-last: a view, NCHW: a tiled
-transposed copy), :func:`torch.nn.functional.embedding_bag` with per-tap bilinear weights, which
-reads each tap's ``C`` contiguous values and writes every output value once. Its gradient is exact: for
-the features a gather over the taps sorted by table row (:class:`_TableGrad`), for the sampling
-coordinates and hence the pose through the tap weights. The
-separable structure of ``_I H_B`` (image row and depth depend on the BEV row only) keeps the row
-quantities ``W_B`` times smaller than the pixel grid. Results are views with channels-last strides
-(physically ``(B, M, H_B, W_B, C)``). Design and measurements: ``docs/warp.md``.
+The fast path (:mod:`sdca_geom._sampling`) is a 4-tap gather over the features' pixel rows
+(channels-last: a view, NCHW: a tiled transposed copy), :func:`torch.nn.functional.embedding_bag` with
+per-tap bilinear weights, which reads each tap's ``C`` contiguous values and writes every output value
+once. Its gradient is exact: for the features a gather over the taps sorted by table row, for the
+sampling coordinates and hence the pose through the tap weights. The separable structure of ``_I H_B``
+(image row and depth depend on the BEV row only) keeps the row quantities ``W_B`` times smaller than
+the pixel grid. Results are views with channels-last strides (physically ``(B, M, H_B, W_B, C)``).
+Design and measurements: ``docs/warp.md``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ import math
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from . import homography as _h
@@ -43,6 +42,7 @@ from ._checks import (
     check_positive,
     plane_heights_tensor,
 )
+from ._sampling import _REDUCED, _coords, _gather_rows, _project, _sample, _tap_table
 from .camera import GroundCamera
 
 __all__ = [
@@ -67,289 +67,8 @@ HEIGHT_MIN = 1e-3
 
 
 # --------------------------------------------------------------------------------------------------
-# Sampling core (unchecked): coordinates -> 4 bilinear taps -> embedding_bag gather.
-# --------------------------------------------------------------------------------------------------
-
-
-def _depth_floor(dtype: torch.dtype) -> float:
-    """Depths in ``(0, floor]`` count as "not in front" (``finfo(dtype).tiny ** 0.25``).
-
-    ``dtype`` is the caller's (camera/homography) dtype, in which the gradients come back. The
-    coordinate derivatives grow like ``W / depth``; the floor keeps them, and the quotient rule's
-    ``X / (w * w)`` of masked-out pixels, many orders below overflow (3e-10 m for float32).
-    """
-    if dtype in _REDUCED:
-        dtype = torch.float32
-    return torch.finfo(dtype).tiny ** 0.25
-
-
-def _project(homography: Tensor, dsize: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
-    """Apply ``(..., 3, 3)`` destination->source homographies to the pixel grid of ``dsize``.
-
-    Returns the homogeneous ``(X, Y, w)``: ``X`` is ``(..., H_d, W_d)``; ``Y`` and ``w`` are
-    ``(..., H_d, 1)`` when the first column is ``(·, 0, 0)`` for every matrix (the separable case of
-    ``_I H_B`` and ``_B H_I``: the source row and the depth depend on the destination row only), else
-    ``(..., H_d, W_d)``. Row-shaped tensors make every row quantity below ``W_d`` times cheaper.
-    """
-    Hd, Wd = dsize
-    ub = torch.arange(Wd, dtype=homography.dtype, device=homography.device)
-    vb = torch.arange(Hd, dtype=homography.dtype, device=homography.device).unsqueeze(-1)
-    h = homography[..., None, None, :, :]
-    X = h[..., 0, 0] * ub + (h[..., 0, 1] * vb + h[..., 0, 2])
-    Y = h[..., 1, 1] * vb + h[..., 1, 2]
-    w = h[..., 2, 1] * vb + h[..., 2, 2]
-    if not bool((homography[..., 1:, 0] == 0).all()):
-        Y = Y + h[..., 1, 0] * ub
-        w = w + h[..., 2, 0] * ub
-    return X, Y, w
-
-
-def _taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.dtype):
-    """The two linear-interpolation taps along one axis: ``(j0, j1), (w0, w1)``, each shaped like coord.
-
-    ``coord`` lies in ``[-1, size]`` (clamped: beyond it every tap is outside anyway). Taps outside
-    ``[0, size)`` get weight 0 (and zero derivative) and a clamped, valid index: grid_sample's zero
-    padding without a padded copy. Weights come in ``dtype``, indices in ``index_dtype``.
-    """
-    c0 = torch.floor(coord.detach())
-    frac = (coord - c0).to(dtype)  # differentiable in coord (floor has zero derivative)
-    i0 = c0.to(index_dtype)  # in [-1, size]
-    i1 = i0 + 1
-    j0, j1 = i0.clamp(0, size - 1), i1.clamp(0, size - 1)
-    return (j0, j1), ((1 - frac) * (i0 == j0), frac * (i1 == j1))
-
-
-#: Bytes in the blocks of the tiled transpose: one cache line.
-_TILE_BYTES = 64
-#: The tiled transpose goes through a reused buffer of about this many bytes, a few images at a time.
-_CHUNK_BYTES = 1 << 22
-
-
-def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
-    """``(B, R, K)`` from a contiguous ``(B, K, R)`` buffer ``x``: a tiled transpose in two copies.
-
-    A one-copy transpose reads (or writes) one element per cache line: ATen's 2-D transposed copy is
-    scalar and single-threaded, the generic permuted copy no better. With blocks of ``k`` elements (64
-    bytes), the first copy transposes ``k``-row strips (``(K/k, k, R) -> (K/k, R, k)``: ``k`` source
-    rows streamed side by side, the destination written in full lines) and the second moves whole
-    blocks (``(K/k, R, k) -> (R, K/k, k)``), so each copy reads and writes full cache lines, and ATen
-    shares both between torch's threads. The strips go through one reused buffer of a few MiB, a chunk
-    of images at a time, which stays in cache and keeps the workspace O(1) (with glibc's default malloc
-    an input-sized temporary would be a fresh mmap, faulted in on every call). At the BEV-Net workload
-    (8 x 512 x 3072 float32, 2 cores) that is 8-9 ms against 13-19 ms for B 2-D transposes
-    (``docs/warp.md``). When ``k`` divides only ``R`` the blocks are taken along ``R`` (the same two
-    copies in the other order); when it divides neither, one permuted copy.
-    """
-    src = x.detach()  # never recorded by autograd: _PixelRows is the op
-    out = torch.empty(B, R, K, dtype=src.dtype, device=src.device)
-    k = max(1, _TILE_BYTES // src.element_size())
-    if K % k == 0:
-        tiles, staged = src.view(B, K // k, k, R).transpose(2, 3), out.view(B, R, K // k, k)
-        swap = lambda t: t.transpose(1, 2)  # (n, K/k, R, k) -> (n, R, K/k, k)
-    elif R % k == 0:
-        tiles, staged = src.view(B, K, R // k, k).transpose(1, 2), out.view(B, R // k, k, K)
-        swap = lambda t: t.transpose(2, 3)  # (n, R/k, K, k) -> (n, R/k, k, K)
-    else:
-        return out.copy_(src.view(B, K, R).transpose(1, 2))
-    n = max(1, min(B, _CHUNK_BYTES // max(1, R * K * src.element_size())))
-    buf = torch.empty((n, *tiles.shape[1:]), dtype=src.dtype, device=src.device)
-    for b in range(0, B, n):
-        m = min(n, B - b)
-        buf[:m].copy_(tiles[b : b + m])
-        staged[b : b + m].copy_(swap(buf[:m]))
-    return out
-
-
-class _PixelRows(torch.autograd.Function):
-    """Contiguous NCHW ``(B, C, H, W)`` -> ``(B·H·W, C)`` pixel rows; the backward is :class:`_Planes`."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor) -> Tensor:
-        B, C, H, W = x.shape
-        ctx.shape = (B, C, H, W)
-        return _transpose_rows(x.contiguous(), B, H * W, C).view(B * H * W, C)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor) -> Tensor:
-        return _Planes.apply(grad, ctx.shape)
-
-
-class _Planes(torch.autograd.Function):
-    """``(B·H·W, C)`` pixel rows -> NCHW ``(B, C, H, W)``: the inverse of :class:`_PixelRows`.
-
-    Each is the other's backward, so gradients of gradients (``create_graph=True``) pass through both.
-    """
-
-    @staticmethod
-    def forward(ctx, rows: Tensor, shape: tuple[int, int, int, int]) -> Tensor:
-        B, C, H, W = shape
-        return _transpose_rows(rows.contiguous(), B, C, H * W).view(B, C, H, W)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        return _PixelRows.apply(grad), None
-
-
-def _pixel_rows(features: Tensor) -> Tensor:
-    """The ``(B·H·W, C)`` table of pixel rows of C contiguous values that embedding_bag gathers from.
-
-    A view for channels-last input. A strided table (B = 1 makes the reshape of NCHW a transposed view)
-    would send embedding_bag down a path over 10x slower, so other layouts are copied.
-    """
-    B, C, H, W = features.shape
-    rows = features.permute(0, 2, 3, 1)
-    if rows.is_contiguous():
-        return rows.reshape(B * H * W, C)
-    if features.is_contiguous() and features.device.type == "cpu":
-        return _PixelRows.apply(features)
-    return rows.reshape(B * H * W, C).contiguous()
-
-
-class _TableGrad(torch.autograd.Function):
-    """Identity on the gathered rows; its backward gives the table's gradient (the gather's scatter).
-
-    ``embedding_bag``'s own table gradient sorts the taps and then adds one scaled output-gradient row
-    per tap (an ``axpy`` of ``C`` values each): 105 ms of the BEV-Net workload's backward, 6.5 ms of the
-    small case's. The same sum is a gather too: sorted by table row, the taps of each row form a bag of
-    output-gradient rows with the taps' weights, so the forward kernel computes it (48 and 2.4 ms,
-    identical values; ``docs/warp.md``). The tap weights' gradient stays with ``embedding_bag``.
-    """
-
-    @staticmethod
-    def forward(ctx, out: Tensor, table: Tensor, idx: Tensor, wts: Tensor) -> Tensor:
-        ctx.save_for_backward(idx, wts)
-        ctx.rows = table.shape[0]
-        return out
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        idx, wts = ctx.saved_tensors
-        grad_table = None
-        if ctx.needs_input_grad[1]:
-            flat = idx.reshape(-1)
-            rows, order = torch.sort(flat, stable=True)  # stable: a fixed summation order per row
-            taps = idx.shape[1]
-            bags = torch.div(order, taps, rounding_mode="floor").to(flat.dtype)
-            counts = torch.bincount(rows, minlength=ctx.rows)
-            offsets = torch.zeros(ctx.rows, dtype=flat.dtype, device=flat.device)
-            torch.cumsum(counts[:-1], 0, out=offsets[1:])
-            grad_table = F.embedding_bag(
-                bags, grad.contiguous(), offsets, mode="sum", per_sample_weights=wts.reshape(-1)[order]
-            )
-        return grad, grad_table, None, None
-
-
-class _WeightGradGuard(torch.autograd.Function):
-    """Identity on the tap weights that keeps unsupported second derivatives loud.
-
-    The gather runs on the detached table (its table gradient is :class:`_TableGrad`'s), so the weights'
-    gradient, ``<grad_out, tap row>``, would look constant in the table to a second differentiation and
-    the cross term d(pose gradient)/d(features) would silently vanish. Under ``create_graph`` this adds
-    zeros that depend on the table and raise when differentiated.
-    """
-
-    @staticmethod
-    def forward(ctx, wts: Tensor, table: Tensor) -> Tensor:
-        ctx.save_for_backward(table)
-        return wts.view_as(wts)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        if torch.is_grad_enabled() and ctx.needs_input_grad[1]:
-            (table,) = ctx.saved_tensors
-            grad = grad + _SecondOrderError.apply(table, grad)
-        return grad, None
-
-
-class _SecondOrderError(torch.autograd.Function):
-    """Zeros shaped like ``like`` that depend on ``table``; differentiating them raises."""
-
-    @staticmethod
-    def forward(ctx, table: Tensor, like: Tensor) -> Tensor:
-        return torch.zeros_like(like)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        raise RuntimeError(
-            "bev_warp: the second derivative of the pose gradient with respect to the features is not "
-            "supported (embedding_bag's per-sample-weights gradient is differentiable once); second "
-            "derivatives through the feature gradient are"
-        )
-
-
-def _gather(idx: Tensor, table: Tensor, wts: Tensor) -> Tensor:
-    """``embedding_bag(idx, table, per_sample_weights=wts)``; the table gradient by :class:`_TableGrad`."""
-    if not (table.requires_grad and torch.is_grad_enabled()):
-        return F.embedding_bag(idx, table, mode="sum", per_sample_weights=wts)
-    if wts.requires_grad:
-        wts = _WeightGradGuard.apply(wts, table)
-    out = F.embedding_bag(idx, table.detach(), mode="sum", per_sample_weights=wts)
-    # wts itself, not detached: under create_graph the table gradient stays differentiable in the pose.
-    return _TableGrad.apply(out, table, idx, wts)
-
-
-def _coords(
-    X: Tensor, Y: Tensor, w: Tensor, size: tuple[int, int], grad_dtype: torch.dtype, min_depth: float = 0.0
-) -> tuple[Tensor, Tensor]:
-    """Source coordinates ``(X / w, Y / w)`` clamped into ``[-1, W] × [-1, H]``; -1 where ``w ≤ min_depth``.
-
-    Clamping keeps the integer conversion in range; pixels not in front go to -1, where both taps are
-    outside. X and Y are finite (checked homographies), so no NaN can arise.
-    """
-    H, W = size
-    thr = max(float(min_depth), _depth_floor(grad_dtype))
-    front = w > thr
-    w_safe = torch.where(front, w, 1.0)
-    u = torch.where(front, X / w_safe, -1.0).clamp(-1, W)
-    v = torch.where(front, Y / w_safe, -1.0).clamp(-1, H)
-    return u, v
-
-
-def _tap_table(
-    u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype
-) -> tuple[Tensor, Tensor]:
-    """``(N, 4)`` row indices into the ``(B·H·W, C)`` pixel table and bilinear weights in ``dtype``.
-
-    ``u``: ``(B, M, H_d, W_d)``; ``v``: the same or row-shaped ``(B, M, H_d, 1)``. ``N = B·M·H_d·W_d``.
-    """
-    H, W = size
-    itype = torch.int32 if B * H * W < 2**31 else torch.int64
-    (u0, u1), (wu0, wu1) = _taps(u, W, dtype, itype)
-    (v0, v1), (wv0, wv1) = _taps(v, H, dtype, itype)
-    base = torch.arange(B, device=u.device, dtype=itype).view(B, 1, 1, 1) * (H * W)
-    r0, r1 = v0 * W + base, v1 * W + base  # row-shaped in the separable case
-    # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
-    idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)
-    wts = torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
-    return idx, wts
-
-
-def _gather_rows(features: Tensor, idx: Tensor, wts: Tensor, dsize: tuple[int, int]) -> Tensor:
-    """The gather of ``features (B, C, H, W)`` at the taps: ``(B, M, C, H_d, W_d)``, channels-last strides."""
-    B, C = features.shape[:2]
-    out = _gather(idx, _pixel_rows(features), wts)
-    return out.view(B, -1, *dsize, C).permute(0, 1, 4, 2, 3)
-
-
-def _sample(
-    features: Tensor, X: Tensor, Y: Tensor, w: Tensor, grad_dtype: torch.dtype, min_depth: float = 0.0
-) -> Tensor:
-    """Bilinear sampling of ``features (B, C, H, W)`` at ``(X / w, Y / w)``; zero where ``w ≤ min_depth``.
-
-    ``X``: ``(B, M, H_d, W_d)``; ``Y, w``: the same or row-shaped ``(B, M, H_d, 1)``; geometry dtype.
-    Returns ``(B, M, C, H_d, W_d)`` in the dtype of ``features``, a view of ``(B, M, H_d, W_d, C)``.
-    """
-    B, _, H, W = features.shape
-    u, v = _coords(X, Y, w, (H, W), grad_dtype, min_depth)
-    idx, wts = _tap_table(u, v, B, (H, W), features.dtype)
-    return _gather_rows(features, idx, wts, tuple(X.shape[2:]))
-
-
-# --------------------------------------------------------------------------------------------------
 # Boundary checks.
 # --------------------------------------------------------------------------------------------------
-
-_REDUCED = (torch.float16, torch.bfloat16)
 
 
 def _check_features(features: object, name: str = "features") -> Tensor:

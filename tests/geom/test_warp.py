@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from torch.autograd import gradcheck
 
 import sdca_geom as g
+from sdca_geom import _sampling as S_
 from sdca_geom import warp as W_
 
 from . import reference as ref
@@ -314,8 +315,8 @@ class TestBevWarp:
         x.view(-1)[::7] = float("nan")  # copies move bits: non-finite values stay where they are
         x.view(-1)[3::11] = float("inf")
         if chunk_images is not None:
-            monkeypatch.setattr(W_, "_CHUNK_BYTES", chunk_images * K * R * x.element_size())
-        got = W_._transpose_rows(x, B, R, K)
+            monkeypatch.setattr(S_, "_CHUNK_BYTES", chunk_images * K * R * x.element_size())
+        got = S_._transpose_rows(x, B, R, K)
         expect = x.transpose(1, 2)
         assert got.is_contiguous() and got.shape == (B, R, K)
         assert torch.equal(got.isnan(), expect.isnan())
@@ -358,7 +359,7 @@ class TestBevWarp:
         w = torch.rand(200, 4, dtype=dtype, generator=gen) * (torch.rand(200, 4, generator=gen) > 0.2)
         gout = torch.randn(200, 5, dtype=dtype, generator=gen)
         t1, w1 = table.clone().requires_grad_(), w.clone().requires_grad_()
-        (W_._gather(idx, t1, w1) * gout).sum().backward()
+        (S_._gather(idx, t1, w1) * gout).sum().backward()
         t2, w2 = table.clone().requires_grad_(), w.clone().requires_grad_()
         (F.embedding_bag(idx, t2, mode="sum", per_sample_weights=w2) * gout).sum().backward()
         brute = torch.zeros_like(table).index_add_(
