@@ -350,9 +350,12 @@ class TestBevWarp:
         assert torch.equal(out, expect)
 
     @pytest.mark.parametrize("dtype", [f64, torch.float32])
-    def test_table_gradient_equals_embedding_bags_own(self, dtype):
+    @pytest.mark.parametrize("counting", [True, False])  # the CPU's bag offsets; CUDA's (searchsorted)
+    def test_table_gradient_equals_embedding_bags_own(self, dtype, counting, monkeypatch):
         # _gather computes the table's gradient as a gather over the taps sorted by row; it must equal
         # embedding_bag's own backward and a brute-force scatter (repeated rows, unused rows, weight 0).
+        offsets = S_._bag_offsets
+        monkeypatch.setattr(S_, "_bag_offsets", lambda rows, n: offsets(rows, n, counting=counting))
         gen = torch.Generator().manual_seed(3)
         table = torch.randn(40, 5, dtype=dtype, generator=gen)
         idx = torch.randint(0, 30, (200, 4), generator=gen, dtype=torch.int32)  # rows 30-39 unused
@@ -369,6 +372,16 @@ class TestBevWarp:
         torch.testing.assert_close(t1.grad, t2.grad, **tol)
         torch.testing.assert_close(t1.grad, brute, **tol)
         assert torch.equal(w1.grad, w2.grad) and not t1.grad[30:].any()
+
+    @pytest.mark.parametrize("itype", [torch.int32, torch.int64])
+    def test_bag_offsets_by_counting_and_by_search_agree(self, itype):
+        # Both strategies (counting on the CPU, binary search on CUDA) against a brute-force count,
+        # with empty bags at the start, in the middle and at the end.
+        rows = torch.tensor([1, 1, 2, 2, 2, 5, 5, 6], dtype=itype)
+        expect = torch.tensor([sum(int(r) < k for r in rows) for k in range(9)], dtype=itype)
+        for counting in (True, False):
+            got = S_._bag_offsets(rows, 9, counting=counting)
+            assert got.dtype == itype and torch.equal(got, expect), counting
 
     @pytest.mark.parametrize("channels_last", [False, True])
     def test_second_derivatives_through_the_feature_gradient(self, channels_last):
