@@ -18,6 +18,10 @@ from torch import Tensor
 #: Half-precision dtypes: gathered in their dtype, with float32/float64 geometry.
 _REDUCED = (torch.float16, torch.bfloat16)
 
+#: Tables of at most this many pixel rows are indexed with int32 (half the index memory), larger ones
+#: with int64.
+_INT32_ROWS = 2**31 - 1
+
 
 def _depth_floor(dtype: torch.dtype) -> float:
     """Depths in ``(0, floor]`` count as "not in front" (``finfo(dtype).tiny ** 0.25``).
@@ -278,7 +282,7 @@ def _tap_table(
     ``u``: ``(B, M, H_d, W_d)``; ``v``: the same or row-shaped ``(B, M, H_d, 1)``. ``N = B·M·H_d·W_d``.
     """
     H, W = size
-    itype = torch.int32 if B * H * W < 2**31 else torch.int64
+    itype = torch.int32 if B * H * W <= _INT32_ROWS else torch.int64
     (u0, u1), (wu0, wu1) = _taps(u, W, dtype, itype)
     (v0, v1), (wv0, wv1) = _taps(v, H, dtype, itype)
     base = torch.arange(B, device=u.device, dtype=itype).view(B, 1, 1, 1) * (H * W)

@@ -31,6 +31,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from . import _sampling
 from . import homography as _h
 from ._checks import (
     PITCH_MAX,
@@ -340,9 +341,11 @@ class BEVWarpPlan:
         )
         # Checked now; the geometry in the camera's own dtype serves half-precision features.
         X, Y, w, cdt = _bev_geometry(None, image_size, bev_size, self._camera)
-        self._device = dev if dev is not None else X.device
+        if dev is not None:
+            X, Y, w = X.to(dev), Y.to(dev), w.to(dev)
+        self._device = X.device  # as tensors report it ("cuda" becomes "cuda:0"), for the checks below
         self.batch, self.num_planes = X.shape[:2]
-        self._own = (X.to(self._device), Y.to(self._device), w.to(self._device), cdt)
+        self._own = (X, Y, w, cdt)
         self._taps: dict[torch.dtype, tuple[Tensor, Tensor]] = {}
 
     @property
@@ -385,6 +388,8 @@ class BEVWarpPlan:
                 idx, wts = self._taps_for(features.dtype)
             if self.batch != B:  # one camera, B frames: the same taps in each frame's block of pixel rows
                 H, W = self.image_size
+                if B * H * W > _sampling._INT32_ROWS:  # one frame's int32 rows would overflow the batch's
+                    idx = idx.long()
                 offsets = torch.arange(B, device=idx.device, dtype=idx.dtype).view(B, 1, 1) * (H * W)
                 idx = (idx.unsqueeze(0) + offsets).view(-1, 4)
                 wts = wts.unsqueeze(0).expand(B, *wts.shape).reshape(-1, 4)

@@ -517,6 +517,27 @@ class TestBevWarpPlan:
         assert evaluated.shape == (1, 2, 3, 12, 16)
         assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
 
+    def test_int64_rows_past_the_int32_range(self, monkeypatch):
+        # Tables past _INT32_ROWS rows are indexed with int64 (also where a one-camera plan spreads its
+        # taps over a batch); lower the bar so that a small problem takes that path, values and gradients
+        # unchanged.
+        f = torch.randn(3, 4, 12, 16, dtype=f64)
+        gout = torch.randn(3, 2, 4, 12, 16, dtype=f64)
+        warp = lambda x: g.bev_warp(x, 6.0, 0.7, 14.0, 14.5, plane_heights=(0.0, 1.5))
+        x0 = f.clone().requires_grad_()
+        (warp(x0) * gout).sum().backward()
+        plan = g.bev_warp_plan((12, 16), 6.0, 0.7, 14.0, 14.5, plane_heights=(0.0, 1.5))
+        monkeypatch.setattr(S_, "_INT32_ROWS", 12 * 16 * 2)  # one frame fits, three do not
+        assert plan._taps_for(f64)[0].dtype == torch.int32
+        x1, x2 = f.clone().requires_grad_(), f.clone().requires_grad_()
+        (warp(x1) * gout).sum().backward()
+        (plan(x2) * gout).sum().backward()
+        assert torch.equal(x1.grad, x0.grad) and torch.equal(x2.grad, x0.grad)
+        seen = []
+        gather = W_._gather_rows
+        monkeypatch.setattr(W_, "_gather_rows", lambda f_, i, *a: seen.append(i.dtype) or gather(f_, i, *a))
+        assert torch.equal(plan(f), warp(f)) and seen == [torch.int64]  # the plan's own indices widened
+
     def test_gradient_reaches_the_features_only(self):
         cam = _cam(2, scale=1 / 32)
         h = cam["height"].clone().requires_grad_()
