@@ -176,6 +176,19 @@ def _bag_offsets(rows: Tensor, n: int, counting: bool | None = None) -> Tensor:
     return offsets
 
 
+def _scatter_plan(idx: Tensor, rows: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The table gradient's bags for the taps ``idx (N, k)`` into a table of ``rows`` rows.
+
+    Returns ``(order, bags, offsets)``: the tap positions sorted (stably) by table row, the output row of
+    each, and where each table row's bag starts. They depend on the taps only, so fixed taps
+    (:class:`sdca_geom.BEVWarpPlan`) keep them.
+    """
+    flat = idx.reshape(-1)
+    keys, order = torch.sort(flat, stable=True)  # stable: a fixed summation order per row
+    bags = torch.div(order, idx.shape[1], rounding_mode="floor").to(flat.dtype)
+    return order, bags, _bag_offsets(keys, rows)
+
+
 class _TableGrad(torch.autograd.Function):
     """Identity on the gathered rows; its backward gives the table's gradient (the gather's scatter).
 
@@ -184,28 +197,26 @@ class _TableGrad(torch.autograd.Function):
     small case's. The same sum is a gather too: sorted by table row, the taps of each row form a bag of
     output-gradient rows with the taps' weights, so the forward kernel computes it (48 and 2.4 ms,
     identical values; ``docs/warp.md``). The tap weights' gradient stays with ``embedding_bag``.
+    ``scatter``: the taps' :func:`_scatter_plan`, if kept; else made in the backward.
     """
 
     @staticmethod
-    def forward(ctx, out: Tensor, table: Tensor, idx: Tensor, wts: Tensor) -> Tensor:
-        ctx.save_for_backward(idx, wts)
+    def forward(ctx, out: Tensor, table: Tensor, idx: Tensor, wts: Tensor, scatter) -> Tensor:
         ctx.rows = table.shape[0]
+        ctx.kept = scatter is not None
+        ctx.save_for_backward(idx, wts, *(scatter or ()))
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        idx, wts = ctx.saved_tensors
+        idx, wts, *scatter = ctx.saved_tensors
         grad_table = None
         if ctx.needs_input_grad[1]:
-            flat = idx.reshape(-1)
-            rows, order = torch.sort(flat, stable=True)  # stable: a fixed summation order per row
-            taps = idx.shape[1]
-            bags = torch.div(order, taps, rounding_mode="floor").to(flat.dtype)
-            offsets = _bag_offsets(rows, ctx.rows)
+            order, bags, offsets = scatter if ctx.kept else _scatter_plan(idx, ctx.rows)
             grad_table = F.embedding_bag(
                 bags, grad.contiguous(), offsets, mode="sum", per_sample_weights=wts.reshape(-1)[order]
             )
-        return grad, grad_table, None, None
+        return grad, grad_table, None, None, None
 
 
 class _WeightGradGuard(torch.autograd.Function):
@@ -246,15 +257,19 @@ class _SecondOrderError(torch.autograd.Function):
         )
 
 
-def _gather(idx: Tensor, table: Tensor, wts: Tensor) -> Tensor:
-    """``embedding_bag(idx, table, per_sample_weights=wts)``; the table gradient by :class:`_TableGrad`."""
+def _gather(idx: Tensor, table: Tensor, wts: Tensor, scatter=None) -> Tensor:
+    """``embedding_bag(idx, table, per_sample_weights=wts)``; the table gradient by :class:`_TableGrad`.
+
+    ``scatter``: ``None`` or a callable returning the taps' :func:`_scatter_plan` (called only when the
+    table's gradient will be needed).
+    """
     if not (table.requires_grad and torch.is_grad_enabled()):
         return F.embedding_bag(idx, table, mode="sum", per_sample_weights=wts)
     if wts.requires_grad:
         wts = _WeightGradGuard.apply(wts, table)
     out = F.embedding_bag(idx, table.detach(), mode="sum", per_sample_weights=wts)
     # wts itself, not detached: under create_graph the table gradient stays differentiable in the pose.
-    return _TableGrad.apply(out, table, idx, wts)
+    return _TableGrad.apply(out, table, idx, wts, None if scatter is None else scatter())
 
 
 def _coords(
@@ -293,10 +308,10 @@ def _tap_table(
     return idx, wts
 
 
-def _gather_rows(features: Tensor, idx: Tensor, wts: Tensor, dsize: tuple[int, int]) -> Tensor:
+def _gather_rows(features: Tensor, idx: Tensor, wts: Tensor, dsize: tuple[int, int], scatter=None) -> Tensor:
     """The gather of ``features (B, C, H, W)`` at the taps: ``(B, M, C, H_d, W_d)``, channels-last strides."""
     B, C = features.shape[:2]
-    out = _gather(idx, _pixel_rows(features), wts)
+    out = _gather(idx, _pixel_rows(features), wts, scatter)
     return out.view(B, -1, *dsize, C).permute(0, 1, 4, 2, 3)
 
 

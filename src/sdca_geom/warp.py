@@ -347,6 +347,7 @@ class BEVWarpPlan:
         self.batch, self.num_planes = X.shape[:2]
         self._own = (X, Y, w, cdt)
         self._taps: dict[torch.dtype, tuple[Tensor, Tensor]] = {}
+        self._scatters: dict[torch.dtype, tuple[Tensor, Tensor, Tensor]] = {}
 
     @property
     def device(self) -> torch.device:
@@ -368,6 +369,31 @@ class BEVWarpPlan:
             taps = self._taps[dtype] = _tap_table(u, v, self.batch, self.image_size, dtype)
         return taps
 
+    def _scatter_for(self, dtype: torch.dtype, frames: int, wide: bool) -> tuple[Tensor, Tensor, Tensor]:
+        """The table gradient's bags (:func:`_sampling._scatter_plan`) of the taps, kept like them.
+
+        For one camera and ``frames`` frames: frame ``b``'s table rows all follow frame ``b - 1``'s, so
+        the stable order of the batch is each frame's order shifted, the bags a sort would give.
+        ``wide``: the batch's indices are int64.
+        """
+        with torch.no_grad(), torch.inference_mode(False):
+            idx = self._taps_for(dtype)[0]
+            scatter = self._scatters.get(dtype)
+            if scatter is None:
+                rows = self.batch * self.image_size[0] * self.image_size[1]
+                scatter = self._scatters[dtype] = _sampling._scatter_plan(idx, rows)
+            if frames == self.batch:
+                return scatter
+            order, bags, offsets = scatter
+            if wide:
+                bags, offsets = bags.long(), offsets.long()
+            b = torch.arange(frames, device=idx.device).view(frames, 1)
+            return (
+                (order + b * idx.numel()).view(-1),  # positions in the batch's flattened taps
+                (bags + (b * idx.shape[0]).to(bags.dtype)).view(-1),  # the batch's output rows
+                (offsets + (b * idx.numel()).to(offsets.dtype)).view(-1),  # bag starts
+            )
+
     def __call__(self, features: Tensor) -> Tensor:
         """``(B, C, H, W)`` features → ``(B, M, C, H_B, W_B)``, channels-last strides, as :func:`bev_warp`."""
         features = _check_features(features)
@@ -386,14 +412,16 @@ class BEVWarpPlan:
             # with autograd saves them for the backward.
             with torch.inference_mode(False):
                 idx, wts = self._taps_for(features.dtype)
+            H, W = self.image_size
+            wide = B * H * W > _sampling._INT32_ROWS and idx.dtype == torch.int32
             if self.batch != B:  # one camera, B frames: the same taps in each frame's block of pixel rows
-                H, W = self.image_size
-                if B * H * W > _sampling._INT32_ROWS:  # one frame's int32 rows would overflow the batch's
+                if wide:  # one frame's int32 rows would overflow the batch's
                     idx = idx.long()
                 offsets = torch.arange(B, device=idx.device, dtype=idx.dtype).view(B, 1, 1) * (H * W)
                 idx = (idx.unsqueeze(0) + offsets).view(-1, 4)
                 wts = wts.unsqueeze(0).expand(B, *wts.shape).reshape(-1, 4)
-        return _gather_rows(features, idx, wts, self.bev_size)
+        scatter = lambda: self._scatter_for(features.dtype, B, wide)  # called only if a backward will need it
+        return _gather_rows(features, idx, wts, self.bev_size, scatter)
 
     def __repr__(self) -> str:
         return (

@@ -538,6 +538,26 @@ class TestBevWarpPlan:
         monkeypatch.setattr(W_, "_gather_rows", lambda f_, i, *a: seen.append(i.dtype) or gather(f_, i, *a))
         assert torch.equal(plan(f), warp(f)) and seen == [torch.int64]  # the plan's own indices widened
 
+    @pytest.mark.parametrize("frames", [1, 3])  # the plan's own batch; one camera spread over 3 frames
+    def test_kept_scatter_gives_the_same_gradient(self, frames, monkeypatch):
+        # The table gradient's bags are sorted once per plan (and shifted per frame), not per backward;
+        # the gradient equals bev_warp's, which sorts every time.
+        calls = []
+        plan_scatter = S_._scatter_plan
+        monkeypatch.setattr(S_, "_scatter_plan", lambda *a: calls.append(1) or plan_scatter(*a))
+        plan = g.bev_warp_plan((12, 16), 6.0, 0.7, 14.0, 14.5, plane_heights=(0.0, 1.5))
+        gout = torch.randn(frames, 2, 5, 12, 16, dtype=f64)
+        for _ in range(3):
+            f = torch.randn(frames, 5, 12, 16, dtype=f64)
+            x1, x2 = f.clone().requires_grad_(), f.clone().requires_grad_()
+            (plan(x1) * gout).sum().backward()
+            n_plan = len(calls)
+            warp = g.bev_warp(x2, 6.0, 0.7, 14.0, 14.5, plane_heights=(0.0, 1.5))
+            (warp * gout).sum().backward()
+            assert torch.equal(x1.grad, x2.grad)
+            del calls[n_plan:]  # bev_warp's own sort
+        assert len(calls) == 1
+
     def test_gradient_reaches_the_features_only(self):
         cam = _cam(2, scale=1 / 32)
         h = cam["height"].clone().requires_grad_()
