@@ -203,7 +203,6 @@ class _TableGrad(torch.autograd.Function):
     @staticmethod
     def forward(ctx, out: Tensor, table: Tensor, idx: Tensor, wts: Tensor, scatter) -> Tensor:
         ctx.rows = table.shape[0]
-        ctx.kept = scatter is not None
         ctx.save_for_backward(idx, wts, *(scatter or ()))
         return out
 
@@ -212,7 +211,7 @@ class _TableGrad(torch.autograd.Function):
         idx, wts, *scatter = ctx.saved_tensors
         grad_table = None
         if ctx.needs_input_grad[1]:
-            order, bags, offsets = scatter if ctx.kept else _scatter_plan(idx, ctx.rows)
+            order, bags, offsets = scatter or _scatter_plan(idx, ctx.rows)
             grad_table = F.embedding_bag(
                 bags, grad.contiguous(), offsets, mode="sum", per_sample_weights=wts.reshape(-1)[order]
             )

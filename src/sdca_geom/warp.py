@@ -311,6 +311,12 @@ def bev_warp(
     return _sample(features, X, Y, w, cdt)
 
 
+def _per_frame(t: Tensor, step: int, frames: int) -> Tensor:
+    """``t`` repeated for ``frames`` frames, frame ``b``'s copy shifted by ``b * step``, concatenated."""
+    shift = torch.arange(frames, device=t.device, dtype=t.dtype).view(frames, *(1,) * t.dim()) * step
+    return (t.unsqueeze(0) + shift).flatten(0, 1)
+
+
 class BEVWarpPlan:
     r"""The sampling taps of :func:`bev_warp` for fixed cameras, made once by :func:`bev_warp_plan`.
 
@@ -360,13 +366,16 @@ class BEVWarpPlan:
     def _taps_for(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         taps = self._taps.get(dtype)
         if taps is None:
-            if dtype in _REDUCED:
-                X, Y, w, cdt = self._own
-            else:  # float32/float64 features fix the camera's dtype in bev_warp: the same here
-                probe = torch.empty(self.batch, 0, *self.image_size, dtype=dtype, device=self.device)
-                X, Y, w, cdt = _bev_geometry(probe, self.image_size, self.bev_size, self._camera)
-            u, v = _coords(X, Y, w, self.image_size, cdt)
-            taps = self._taps[dtype] = _tap_table(u, v, self.batch, self.image_size, dtype)
+            # Kept tensors must be ordinary ones even when first made in inference mode: a later call
+            # with autograd saves them for the backward.
+            with torch.no_grad(), torch.inference_mode(False):
+                if dtype in _REDUCED:
+                    X, Y, w, cdt = self._own
+                else:  # float32/float64 features fix the camera's dtype in bev_warp: the same here
+                    probe = torch.empty(self.batch, 0, *self.image_size, dtype=dtype, device=self.device)
+                    X, Y, w, cdt = _bev_geometry(probe, self.image_size, self.bev_size, self._camera)
+                u, v = _coords(X, Y, w, self.image_size, cdt)
+                taps = self._taps[dtype] = _tap_table(u, v, self.batch, self.image_size, dtype)
         return taps
 
     def _scatter_for(self, dtype: torch.dtype, frames: int, wide: bool) -> tuple[Tensor, Tensor, Tensor]:
@@ -376,23 +385,22 @@ class BEVWarpPlan:
         the stable order of the batch is each frame's order shifted, the bags a sort would give.
         ``wide``: the batch's indices are int64.
         """
-        with torch.no_grad(), torch.inference_mode(False):
-            idx = self._taps_for(dtype)[0]
-            scatter = self._scatters.get(dtype)
-            if scatter is None:
+        idx = self._taps_for(dtype)[0]
+        scatter = self._scatters.get(dtype)
+        if scatter is None:
+            with torch.no_grad(), torch.inference_mode(False):
                 rows = self.batch * self.image_size[0] * self.image_size[1]
                 scatter = self._scatters[dtype] = _sampling._scatter_plan(idx, rows)
-            if frames == self.batch:
-                return scatter
-            order, bags, offsets = scatter
-            if wide:
-                bags, offsets = bags.long(), offsets.long()
-            b = torch.arange(frames, device=idx.device).view(frames, 1)
-            return (
-                (order + b * idx.numel()).view(-1),  # positions in the batch's flattened taps
-                (bags + (b * idx.shape[0]).to(bags.dtype)).view(-1),  # the batch's output rows
-                (offsets + (b * idx.numel()).to(offsets.dtype)).view(-1),  # bag starts
-            )
+        if frames == self.batch:
+            return scatter
+        order, bags, offsets = scatter
+        if wide:
+            bags, offsets = bags.long(), offsets.long()
+        return (
+            _per_frame(order, idx.numel(), frames),  # positions in the batch's flattened taps
+            _per_frame(bags, idx.shape[0], frames),  # the batch's output rows
+            _per_frame(offsets, idx.numel(), frames),  # bag starts
+        )
 
     def __call__(self, features: Tensor) -> Tensor:
         """``(B, C, H, W)`` features → ``(B, M, C, H_B, W_B)``, channels-last strides, as :func:`bev_warp`."""
@@ -407,19 +415,13 @@ class BEVWarpPlan:
             raise ValueError(f"features have batch size {B} but the plan was made for {self.batch} cameras")
         if features.device != self.device:
             raise ValueError(f"features are on {features.device} but the plan is on {self.device}")
-        with torch.no_grad():
-            # Kept taps must be ordinary tensors even when first made in inference mode: a later call
-            # with autograd saves them for the backward.
-            with torch.inference_mode(False):
-                idx, wts = self._taps_for(features.dtype)
-            H, W = self.image_size
-            wide = B * H * W > _sampling._INT32_ROWS and idx.dtype == torch.int32
-            if self.batch != B:  # one camera, B frames: the same taps in each frame's block of pixel rows
-                if wide:  # one frame's int32 rows would overflow the batch's
-                    idx = idx.long()
-                offsets = torch.arange(B, device=idx.device, dtype=idx.dtype).view(B, 1, 1) * (H * W)
-                idx = (idx.unsqueeze(0) + offsets).view(-1, 4)
-                wts = wts.unsqueeze(0).expand(B, *wts.shape).reshape(-1, 4)
+        idx, wts = self._taps_for(features.dtype)
+        H, W = self.image_size
+        wide = B * H * W > _sampling._INT32_ROWS and idx.dtype == torch.int32
+        if self.batch != B:  # one camera, B frames: the same taps in each frame's block of pixel rows
+            # int64 where one frame's int32 rows would overflow the batch's
+            idx = _per_frame(idx.long() if wide else idx, H * W, B)
+            wts = wts.unsqueeze(0).expand(B, *wts.shape).reshape(-1, 4)
         scatter = lambda: self._scatter_for(features.dtype, B, wide)  # called only if a backward will need it
         return _gather_rows(features, idx, wts, self.bev_size, scatter)
 

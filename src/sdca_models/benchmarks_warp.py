@@ -502,13 +502,25 @@ def _part_marks(policy: str) -> tuple[str, str]:
     return f"<!-- bench_warp:{policy}:begin -->", f"<!-- bench_warp:{policy}:end -->"
 
 
+def _split(text: str, begin: str, end: str) -> tuple[str, str, str] | None:
+    """``(before, between, after)`` the first ``begin`` marker and the ``end`` after it, else ``None``."""
+    if begin not in text:
+        return None
+    head, rest = text.split(begin, 1)
+    if end not in rest:
+        return None
+    inner, tail = rest.split(end, 1)
+    return head, inner, tail
+
+
 def _parts(section: str) -> dict[str, str]:
     """The per-policy parts (marker to marker, inclusive) found in an existing section."""
     found = {}
     for policy in POLICY_PARTS:
         begin, end = _part_marks(policy)
-        if begin in section and end in section.split(begin, 1)[1]:
-            found[policy] = begin + section.split(begin, 1)[1].split(end, 1)[0] + end
+        split = _split(section, begin, end)
+        if split is not None:
+            found[policy] = begin + split[1] + end
     return found
 
 
@@ -522,8 +534,8 @@ def write_readme(readme: Path, text: str, command: str, policy: str = "retain") 
     if policy not in POLICY_PARTS:
         raise ValueError(f"policy must be one of {', '.join(POLICY_PARTS)}, got {policy!r}")
     old = readme.read_text() if readme.exists() else "# Benchmarks\n"
-    has_section = MARK_BEGIN in old and MARK_END in old.split(MARK_BEGIN, 1)[1]
-    parts = _parts(old.split(MARK_BEGIN, 1)[1].split(MARK_END, 1)[0]) if has_section else {}
+    split = _split(old, MARK_BEGIN, MARK_END)
+    parts = _parts(split[1]) if split is not None else {}
     title, _, _ = POLICY_PARTS[policy]
     begin, end = _part_marks(policy)
     parts[policy] = "\n".join([begin, title, "", f"Command: `{command}`", "", text, end])
@@ -542,9 +554,8 @@ def write_readme(readme: Path, text: str, command: str, policy: str = "retain") 
         lines += ["", parts.get(pol) or f"{ptitle}\n\nNot run yet: `{pcommand}`."]
     lines.append(MARK_END)
     section = "\n".join(lines)
-    if has_section:
-        head, rest = old.split(MARK_BEGIN, 1)
-        new = head + section + rest.split(MARK_END, 1)[1]
+    if split is not None:
+        new = split[0] + section + split[2]
     else:
         new = old.rstrip("\n") + "\n\n" + section + "\n"
     _atomic_write(readme, new)
