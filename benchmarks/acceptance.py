@@ -5,11 +5,11 @@ Subcommands:
 * ``settings CONFIG`` — print the acceptance settings of the config's ``[notes.acceptance]`` table as
   shell assignments (``eval "$(python benchmarks/acceptance.py settings CONFIG)"``).
 * ``data CONFIG [--set K=V ...]`` — generate ``data.root`` from the config's ``[synth]`` table unless it
-  already holds scene files (:func:`sdca_models.train.ensure_data`).
+  already holds scene files (:func:`sdca_models.training.train.ensure_data`).
 * ``curve-points OUT N`` — pick up to ``N`` snapshot checkpoints of ``OUT/train`` spread evenly over the
   training time (always including the last one) and print their paths.
 * ``average OUT N`` — write ``OUT/train/swa.pt``, the mean weights of the last ``N`` snapshots
-  (:func:`sdca_models.checkpoint.average_weights`), and print its path (nothing when there are none).
+  (:func:`sdca_models.training.checkpoint.average_weights`), and print its path (nothing when there are none).
 * ``report OUT [--readme FILE] [--label TEXT]`` — read every ``OUT/eval/*/metrics.json``, write
   ``OUT/acceptance.md`` (comparison table, verdict, metric-versus-time curve data) and
   ``OUT/curve.png``, and append the result to ``FILE`` (e.g. ``benchmarks/README.md``).
@@ -44,7 +44,7 @@ NAMES = {
 
 
 def _config(path: str, overrides=()):
-    from sdca_models.config import load_config
+    from sdca_models.training.config import load_config
 
     return load_config(path, overrides)
 
@@ -66,7 +66,7 @@ def cmd_settings(args) -> int:
 
 
 def cmd_data(args) -> int:
-    from sdca_models.train import ensure_data
+    from sdca_models.training.train import ensure_data
 
     cfg = _config(args.config, args.set or [])
     made = ensure_data(cfg, progress=True)
@@ -104,7 +104,7 @@ def cmd_curve_points(args) -> int:
 
 
 def cmd_average(args) -> int:
-    from sdca_models.checkpoint import atomic_save, average_weights
+    from sdca_models.training.checkpoint import atomic_save, average_weights
 
     run = Path(args.out) / "train"
     snaps = sorted(run.glob("epoch_*.pt"))[-max(1, args.n) :]
@@ -141,8 +141,8 @@ def _machine() -> str:
 
 
 def cmd_report(args) -> int:
-    from sdca_models.evaluate import markdown_table
-    from sdca_models.viz import plot_metric_curve
+    from sdca_models.evaluation.evaluate import markdown_table
+    from sdca_models.training.plots import plot_metric_curve
 
     out = Path(args.out)
     evals = _load_evals(out)

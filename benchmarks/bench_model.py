@@ -3,7 +3,7 @@
 For each preset (default ``bevnet-small`` and ``bevnet``), in one run so the ratios compare like with
 like:
 
-* **train**: ``model.train()``, forward with the predicted pose, :func:`sdca_models.losses.bevnet_loss`
+* **train**: ``model.train()``, forward with the predicted pose, ``bevnet_loss``
   on a fixed synthetic batch (the data layer's keys), backward and an AdamW step — images/s;
 * **infer**: ``model.eval()`` under ``torch.inference_mode()`` — ms/image;
 * optionally (``--channels-last``) the same with the model and images in ``torch.channels_last``.
@@ -34,9 +34,9 @@ import torch
 from torch.utils import benchmark
 
 import sdca_geom
-from sdca_models import allocator
-from sdca_models.bevnet import build_bevnet
-from sdca_models.losses import bevnet_loss
+from sdca_models.app import allocator
+from sdca_models.network.bevnet import build_bevnet
+from sdca_models.network.losses import bevnet_loss
 
 
 def make_batch(B: int, size: tuple[int, int], seed: int = 0) -> tuple[dict, sdca_geom.GroundCamera]:

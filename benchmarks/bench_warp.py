@@ -9,7 +9,7 @@ Usage::
     python benchmarks/bench_warp.py --quick    # a short smoke run; prints only (add --write to record)
     SDCA_MALLOC=system python benchmarks/bench_warp.py --out-dir DIR   # glibc's default malloc
 
-It runs under the ``sdca`` commands' memory policy (:mod:`sdca_models.allocator`: freed memory is
+It runs under the ``sdca`` commands' memory policy (:mod:`sdca_models.app.allocator`: freed memory is
 kept, not unmapped), as ``sdca bench warp`` does; the machine line says which.
 """
 
@@ -19,10 +19,10 @@ import sys
 from pathlib import Path
 
 try:
-    from sdca_models import allocator
+    from sdca_models.app import allocator
 except ImportError:  # a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-    from sdca_models import allocator
+    from sdca_models.app import allocator
 
 if __name__ == "__main__":
     allocator.configure_or_exit("bench_warp.py")  # as the sdca commands run; SDCA_MALLOC=system opts out

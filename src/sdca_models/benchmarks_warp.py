@@ -47,8 +47,7 @@ import torch.nn.functional as F
 from torch.utils import benchmark
 
 import sdca_geom as g
-
-from . import allocator
+from sdca_models.app import allocator
 
 MARK_BEGIN = "<!-- bench_warp:begin -->"
 MARK_END = "<!-- bench_warp:end -->"
@@ -494,7 +493,7 @@ POLICY_PARTS = {
 
 
 def run_policy() -> str:
-    """``"retain"`` when this process keeps freed memory (:mod:`sdca_models.allocator`), else ``"system"``."""
+    """``"retain"`` when this process keeps freed memory (the allocator module), else ``"system"``."""
     return "retain" if allocator.retaining() else "system"
 
 
@@ -620,7 +619,7 @@ def main_from_args(args: argparse.Namespace, command: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sdca_models.commands.bench import add_warp_arguments
+    from sdca_models.app.commands.bench import add_warp_arguments
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_warp_arguments(ap)

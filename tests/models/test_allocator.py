@@ -1,4 +1,4 @@
-"""The sdca commands' memory policy (sdca_models.allocator): it must keep freed memory mapped.
+"""The sdca commands' memory policy (sdca_models.app.allocator): it must keep freed memory mapped.
 
 Each behavioural check runs in a fresh interpreter: the policy is process-wide and cannot be undone.
 """
@@ -12,7 +12,7 @@ import textwrap
 
 import pytest
 
-from sdca_models import allocator
+from sdca_models.app import allocator
 
 glibc = pytest.mark.skipif(allocator._mallopt() is None, reason="the policy acts on glibc only")
 
@@ -20,7 +20,7 @@ glibc = pytest.mark.skipif(allocator._mallopt() is None, reason="the policy acts
 _PROBE = textwrap.dedent(
     """
     import resource, sys, torch
-    from sdca_models import allocator
+    from sdca_models.app import allocator
     if sys.argv[1] != "none":
         allocator.configure(sys.argv[1])
     faults = []
@@ -62,7 +62,7 @@ def test_retain_reuses_freed_pages_and_system_does_not():
 @glibc
 def test_describe_names_the_policy_in_a_fresh_process():
     code = (
-        "from sdca_models import allocator; print(allocator.describe()); "
+        "from sdca_models.app import allocator; print(allocator.describe()); "
         "allocator.configure(); print(allocator.describe())"
     )
     env = {k: v for k, v in os.environ.items() if k != allocator.ENV}
@@ -95,7 +95,7 @@ def test_switching_policy_is_refused(monkeypatch):
 def test_sdca_command_rejects_a_bad_policy():
     env = dict(os.environ, **{allocator.ENV: "bogus"})
     out = subprocess.run(
-        [sys.executable, "-m", "sdca_models.cli", "--version"],
+        [sys.executable, "-m", "sdca_models.app.cli", "--version"],
         capture_output=True,
         text=True,
         env=env,
@@ -107,7 +107,7 @@ def test_sdca_command_rejects_a_bad_policy():
 
 @glibc
 def test_sdca_command_applies_the_policy(monkeypatch):
-    from sdca_models import cli
+    from sdca_models.app import cli
 
     seen = []
     monkeypatch.setattr(allocator, "configure", lambda policy=None: seen.append(policy) or "x")

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import sdca_geom as g
-from sdca_models import analytics as A
+from sdca_models.app import analytics as A
 
 F64 = torch.float64
 

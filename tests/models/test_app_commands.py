@@ -9,9 +9,9 @@ import pytest
 import torch
 from skimage import io
 
-from sdca_models.bevnet import build_bevnet
-from sdca_models.checkpoint import FORMAT, atomic_save
-from sdca_models.cli import main
+from sdca_models.app.cli import main
+from sdca_models.network.bevnet import build_bevnet
+from sdca_models.training.checkpoint import FORMAT, atomic_save
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from sdca_models.backbones import (
+from sdca_models.network.backbones import (
     RESNET_LAYERS,
     VGG16_FRONTEND_CFG,
     ResNet,

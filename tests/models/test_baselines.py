@@ -14,7 +14,7 @@ from scipy.ndimage import map_coordinates
 from torch import nn
 
 import sdca_geom as g
-from sdca_models.baselines import (
+from sdca_models.evaluation.baselines import (
     BASELINES,
     baseline_bev,
     homography_area_ratio,
@@ -212,7 +212,7 @@ class TestIVNet:
         assert set(BASELINES) >= {"cc-oracle", "ivnet-head", "ivnet-feet", "feet-oracle", "gt-bev"}
 
     def test_real_model_runs(self, batch):
-        from sdca_models.bevnet import build_bevnet
+        from sdca_models.network.bevnet import build_bevnet
 
         torch.manual_seed(0)
         out = baseline_bev("ivnet-head", batch, build_bevnet("bevnet-tiny"))

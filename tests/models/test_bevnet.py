@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import sdca_geom
-from sdca_models.bevnet import (
+from sdca_models.network.bevnet import (
     BRANCHES,
     DEFAULT_HEAD_PLANES,
     PRESETS,
@@ -24,7 +24,7 @@ from sdca_models.bevnet import (
     build_bevnet,
     density,
 )
-from sdca_models.losses import bevnet_loss
+from sdca_models.network.losses import bevnet_loss
 
 H, W = 64, 96  # image size of the fast tests; stride-8 features are 8 x 12
 
@@ -456,7 +456,7 @@ def test_imagenet_weights_into_branches(tmp_path):
 def test_model_info_command(capsys):
     import json
 
-    from sdca_models.cli import main
+    from sdca_models.app.cli import main
 
     assert main(["model-info", "--preset", "bevnet-tiny", "--json"]) == 0
     info = json.loads(capsys.readouterr().out)

@@ -13,10 +13,16 @@ import numpy as np
 import pytest
 import torch
 
-import sdca_models.checkpoint as ck
-from sdca_models.checkpoint import CheckpointError, atomic_save, load_checkpoint, rng_state, set_rng_state
-from sdca_models.config import config_from_dict
-from sdca_models.train import Trainer
+import sdca_models.training.checkpoint as ck
+from sdca_models.training.checkpoint import (
+    CheckpointError,
+    atomic_save,
+    load_checkpoint,
+    rng_state,
+    set_rng_state,
+)
+from sdca_models.training.config import config_from_dict
+from sdca_models.training.train import Trainer
 
 TIME_KEYS = {"time_s", "train_time_s", "epoch_time_s"}
 

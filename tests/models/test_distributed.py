@@ -17,9 +17,9 @@ import torch
 import torch.multiprocessing as mp
 from torch import nn
 
-from sdca_models.config import config_from_dict
-from sdca_models.distributed import DistEnv, EpochSampler, SyncBatchNorm2d, convert_sync_batchnorm
-from sdca_models.train import Trainer, build_model, seed_everything
+from sdca_models.training.config import config_from_dict
+from sdca_models.training.distributed import DistEnv, EpochSampler, SyncBatchNorm2d, convert_sync_batchnorm
+from sdca_models.training.train import Trainer, build_model, seed_everything
 
 
 def free_port() -> int:
@@ -187,9 +187,9 @@ def ddp_config(data: Path, out: Path) -> dict:
 WORKER = textwrap.dedent(
     """
     import json, sys, torch
-    from sdca_models.config import config_from_dict
-    from sdca_models.distributed import destroy, init_distributed
-    from sdca_models.train import Trainer
+    from sdca_models.training.config import config_from_dict
+    from sdca_models.training.distributed import destroy, init_distributed
+    from sdca_models.training.train import Trainer
 
     cfg = config_from_dict(json.loads(open(sys.argv[1]).read()))
     env = init_distributed("cpu")

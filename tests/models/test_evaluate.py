@@ -12,9 +12,15 @@ import pytest
 import torch
 
 import sdca_geom as g
-from sdca_models.cli import main as cli_main
-from sdca_models.config import EvalConfig, config_from_dict
-from sdca_models.evaluate import baseline_predictor, evaluate, markdown_table, model_predictor, write_report
+from sdca_models.app.cli import main as cli_main
+from sdca_models.evaluation.evaluate import (
+    baseline_predictor,
+    evaluate,
+    markdown_table,
+    model_predictor,
+    write_report,
+)
+from sdca_models.training.config import EvalConfig, config_from_dict
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +46,7 @@ class TestEvaluate:
     def test_batched_equals_single_image_calls(self, dataset):
         res = evaluate(baseline_predictor("cc-oracle"), dataset, batch_size=5)
         assert len(res.rows) == len(dataset)
-        from sdca_models.baselines import warp_density
+        from sdca_models.evaluation.baselines import warp_density
 
         for i, row in enumerate(res.rows):
             it = dataset[i]
@@ -113,7 +119,7 @@ class TestCLI:
     @pytest.fixture(scope="class")
     @classmethod
     def checkpoint(cls, data, tmp_path_factory) -> Path:
-        from sdca_models.train import Trainer
+        from sdca_models.training.train import Trainer
 
         out = tmp_path_factory.mktemp("run")
         cfg = config_from_dict(
@@ -199,7 +205,7 @@ class TestCLI:
 
     def test_teacher_forcing_changes_the_model_prediction(self, data, checkpoint):
         from sdca_models.data import CityUHKBEV, collate_sdca
-        from sdca_models.train import load_model
+        from sdca_models.training.train import load_model
 
         model, _ = load_model(checkpoint)
         ds = CityUHKBEV(data, split="test")

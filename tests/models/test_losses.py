@@ -7,7 +7,14 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from sdca_models.losses import LOSS_TERMS, BEVNetLoss, LossWeights, bevnet_loss, heatmap_loss, pose_loss
+from sdca_models.network.losses import (
+    LOSS_TERMS,
+    BEVNetLoss,
+    LossWeights,
+    bevnet_loss,
+    heatmap_loss,
+    pose_loss,
+)
 
 ALPHA = 1.25e-6
 

@@ -357,7 +357,7 @@ class TestFiles:
 
 @pytest.mark.slow
 def test_cli_synth_with_preview(tmp_path):
-    from sdca_models.cli import main
+    from sdca_models.app.cli import main
 
     out = tmp_path / "synth"
     rc = main(

@@ -11,9 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from sdca_models.checkpoint import load_checkpoint
-from sdca_models.cli import main as cli_main
-from sdca_models.config import (
+from sdca_models.app.cli import main as cli_main
+from sdca_models.network.losses import LOSS_TERMS
+from sdca_models.training.checkpoint import load_checkpoint
+from sdca_models.training.config import (
     VAL_KEYS,
     ConfigError,
     TrainConfig,
@@ -23,8 +24,7 @@ from sdca_models.config import (
     load_config,
     parse_override,
 )
-from sdca_models.losses import LOSS_TERMS
-from sdca_models.train import Trainer, build_model, plan_epoch, seed_everything
+from sdca_models.training.train import Trainer, build_model, plan_epoch, seed_everything
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -325,7 +325,7 @@ class TestBudgetsAndErrors:
         assert load_checkpoint(tmp_path / "amp" / "last.pt")["scaler"] == {}
 
     def test_non_finite_loss_raises(self, tiny_data, tmp_path, monkeypatch):
-        import sdca_models.train as tr
+        import sdca_models.training.train as tr
 
         real = tr.bevnet_loss
 

@@ -4,7 +4,7 @@ The batch contract (keys, shapes, meanings) is in ``docs/data.md``; :func:`colla
 and :func:`camera_from_batch` their :class:`sdca_geom.GroundCamera`.
 """
 
-from .cityuhk import (
+from sdca_models.data.cityuhk import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     PERSON_KEYS,
@@ -21,7 +21,7 @@ from .cityuhk import (
     roi_mask,
     write_splits,
 )
-from .h5io import (
+from sdca_models.data.h5io import (
     EXTRA_KEYS,
     REQUIRED_KEYS,
     SceneFormatError,
@@ -30,7 +30,7 @@ from .h5io import (
     validate_scene,
     write_scene,
 )
-from .synthetic import PRESETS, SynthConfig, generate_dataset, generate_scene
+from sdca_models.data.synthetic import PRESETS, SynthConfig, generate_dataset, generate_scene
 
 __all__ = [
     "EXTRA_KEYS",

@@ -29,8 +29,7 @@ from torch.utils.data import Dataset
 
 import sdca_geom as g
 from sdca_geom.heatmaps import bev_points, render_bev_map
-
-from .h5io import SceneFormatError, open_scene, validate_scene, write_scene
+from sdca_models.data.h5io import SceneFormatError, open_scene, validate_scene, write_scene
 
 __all__ = [
     "IMAGENET_MEAN",

@@ -34,9 +34,8 @@ import torch
 
 import sdca_geom as g
 from sdca_geom.heatmaps import render_bev_map
-
-from .cityuhk import make_splits, roi_mask, write_splits
-from .h5io import write_scene
+from sdca_models.data.cityuhk import make_splits, roi_mask, write_splits
+from sdca_models.data.h5io import write_scene
 
 __all__ = [
     "PRESETS",
@@ -1138,7 +1137,7 @@ def preview(out_png: str | os.PathLike, root: str | os.PathLike, max_scenes: int
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .h5io import open_scene, validate_scene
+    from sdca_models.data.h5io import open_scene, validate_scene
 
     files = sorted(Path(root).glob("scene_*.h5"))[:max_scenes]
     if not files:

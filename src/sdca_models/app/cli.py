@@ -7,9 +7,9 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from . import __version__
+from sdca_models import __version__
 
-#: Subcommand modules under ``sdca_models.commands``; each defines ``register(subparsers)`` that adds
+#: Subcommand modules under ``sdca_models.app.commands``; each defines ``register(subparsers)`` that adds
 #: its parser and sets ``func``. Add one line per command; the import stays cheap (heavy imports
 #: belong inside the command's function).
 COMMANDS = [
@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sdca {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        importlib.import_module(f"sdca_models.commands.{name}").register(sub)
+        importlib.import_module(f"sdca_models.app.commands.{name}").register(sub)
     return parser
 
 
@@ -47,10 +47,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 def entry() -> None:
     """The ``sdca`` console command: apply the process's memory policy, then :func:`main`.
 
-    The policy (:mod:`sdca_models.allocator`, ``SDCA_MALLOC``) belongs to the program, not to
+    The policy (:mod:`sdca_models.app.allocator`, ``SDCA_MALLOC``) belongs to the program, not to
     :func:`main`, which tests and other programs call in their own process.
     """
-    from . import allocator
+    from sdca_models.app import allocator
 
     allocator.configure_or_exit("sdca")
     sys.exit(main())

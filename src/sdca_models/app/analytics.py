@@ -33,8 +33,8 @@ import torch
 from torch import Tensor
 
 import sdca_geom as g
-
-from .viz import _plt, _save
+from sdca_models.plotting import plt as _plt
+from sdca_models.plotting import save_figure as _save
 
 __all__ = [
     "ImageReport",

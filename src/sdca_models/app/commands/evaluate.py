@@ -10,17 +10,17 @@ import sys
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from sdca_models.baselines import BASELINES, MODEL_BASELINES
-    from sdca_models.checkpoint import CheckpointError
-    from sdca_models.config import ConfigError, EvalConfig
     from sdca_models.data import CityUHKBEV
-    from sdca_models.evaluate import (
+    from sdca_models.evaluation.baselines import BASELINES, MODEL_BASELINES
+    from sdca_models.evaluation.evaluate import (
         baseline_predictor,
         evaluate,
         markdown_table,
         model_predictor,
         write_report,
     )
+    from sdca_models.training.checkpoint import CheckpointError
+    from sdca_models.training.config import ConfigError, EvalConfig
 
     needs_model = args.baseline is None or args.baseline in MODEL_BASELINES
     if needs_model and args.checkpoint is None:
@@ -29,7 +29,7 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     model, ckpt, magnification = None, None, 100.0
     if needs_model:
-        from sdca_models.train import load_model
+        from sdca_models.training.train import load_model
 
         try:
             model, ckpt = load_model(args.checkpoint, device=args.device)
@@ -102,7 +102,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from sdca_models.baselines import BASELINES
+    from sdca_models.evaluation.baselines import BASELINES
 
     p = sub.add_parser(
         "evaluate",

@@ -156,7 +156,7 @@ def points_to_bev_density(
 
 
 def _camera(batch: Mapping[str, Tensor]) -> g.GroundCamera:
-    from .data import camera_from_batch
+    from sdca_models.data import camera_from_batch
 
     return camera_from_batch(batch)
 
@@ -177,7 +177,7 @@ def baseline_bev(
         name: a key of :data:`BASELINES`.
         batch: the data layer's batch (``head_map``, ``feet_map``, ``bev_map`` for its size, camera keys,
             ``head_points``, ``num_people``).
-        model: a :class:`sdca_models.bevnet.BEVNet` for :data:`MODEL_BASELINES` (run in eval mode).
+        model: a :class:`sdca_models.network.bevnet.BEVNet` for :data:`MODEL_BASELINES` (run in eval mode).
         plane_height: the head plane of the CC baselines (m).
         sigma: σ (BEV pixels) of ``cc-oracle-points``.
         magnification: the model's output magnification ``m``.

@@ -1,6 +1,6 @@
 r"""Data-parallel training under ``torchrun``: process group, sampler, synchronised BatchNorm, helpers.
 
-``sdca train CONFIG`` run as ``torchrun --nproc-per-node N -m sdca_models.cli train CONFIG`` (or
+``sdca train CONFIG`` run as ``torchrun --nproc-per-node N -m sdca_models train CONFIG`` (or
 ``torchrun --nproc-per-node N $(which sdca) train CONFIG``) finds ``RANK``, ``WORLD_SIZE`` and
 ``LOCAL_RANK`` in the environment and:
 

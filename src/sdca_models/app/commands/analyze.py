@@ -37,11 +37,11 @@ def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     import sdca_geom as g
-    from sdca_models import analytics as A
-    from sdca_models.bevnet import density
-    from sdca_models.checkpoint import CheckpointError
+    from sdca_models.app import analytics as A
     from sdca_models.data import IMAGENET_MEAN, IMAGENET_STD
-    from sdca_models.train import load_model
+    from sdca_models.network.bevnet import density
+    from sdca_models.training.checkpoint import CheckpointError
+    from sdca_models.training.train import load_model
 
     if (args.height is None) != (args.pitch is None):
         print(

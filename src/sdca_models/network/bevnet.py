@@ -28,8 +28,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import sdca_geom
-
-from .backbones import ResNet, VGGFrontEnd, load_torchvision_weights, resnet, scaled_vgg_cfg
+from sdca_models.network.backbones import (
+    ResNet,
+    VGGFrontEnd,
+    load_torchvision_weights,
+    resnet,
+    scaled_vgg_cfg,
+)
 
 __all__ = [
     "BRANCHES",
@@ -435,7 +440,7 @@ class BEVNet(nn.Module):
     def load_imagenet_weights(self, vgg: object = None, resnet: object = None) -> None:
         """Load torchvision ImageNet weights from local files: ``vgg16_bn`` into both IV encoders,
         a ResNet of the pose backbone's depth into the pose branch (see
-        :func:`sdca_models.backbones.load_torchvision_weights`)."""
+        :func:`sdca_models.network.backbones.load_torchvision_weights`)."""
         if vgg is not None:
             for branch in (self.head, self.feet):
                 if branch is not None:

@@ -40,7 +40,7 @@ def parameter_table(net) -> list[tuple[str, int]]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from sdca_models.bevnet import BEVNet, bevnet_config
+    from sdca_models.network.bevnet import BEVNet, bevnet_config
 
     overrides = {}
     if args.feet_only:

@@ -1,6 +1,6 @@
 r"""Staged training of BEV-Net (paper §5.1): ``sdca train CONFIG``, single process or under torchrun.
 
-The recipe is a list of stages (:class:`sdca_models.config.StageConfig`) run one after another; the
+The recipe is a list of stages (:class:`sdca_models.training.config.StageConfig`) run one after another; the
 paper's is
 
 1. **pretrain** (50 epochs): the head, feet and pose branches with their own losses; the BEV loss is off
@@ -13,7 +13,7 @@ paper's is
 Every stage uses AdamW (lr 8e-4) whose learning rate decays by 0.98 per epoch (one schedule over the whole
 run unless a stage sets ``restart_lr``), batches of 8 images and the train/val parts of the split file.
 
-Checkpoints (:mod:`sdca_models.checkpoint`): ``last.pt`` after every epoch (and every
+Checkpoints (:mod:`sdca_models.training.checkpoint`): ``last.pt`` after every epoch (and every
 ``checkpoint.every_steps`` steps, and when a time or step budget stops the run), ``best.pt`` when the
 validation score improves, weights-only ``epoch_NNNN.pt`` snapshots if asked. ``resume=True`` continues
 from ``last.pt`` bit for bit: the model, optimizer, gradient scaler, learning rate, stage, epoch, step,
@@ -47,10 +47,18 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
-from . import distributed as D
-from .bevnet import BEVNet, BEVNetConfig, build_bevnet
-from .checkpoint import FORMAT, CheckpointError, atomic_save, load_checkpoint, rng_state, set_rng_state
-from .config import (
+from sdca_models.network.bevnet import BEVNet, BEVNetConfig, build_bevnet
+from sdca_models.network.losses import LossWeights, bevnet_loss
+from sdca_models.training import distributed as D
+from sdca_models.training.checkpoint import (
+    FORMAT,
+    CheckpointError,
+    atomic_save,
+    load_checkpoint,
+    rng_state,
+    set_rng_state,
+)
+from sdca_models.training.config import (
     ConfigError,
     StageConfig,
     TrainConfig,
@@ -59,7 +67,6 @@ from .config import (
     config_from_dict,
     config_to_dict,
 )
-from .losses import LossWeights, bevnet_loss
 
 __all__ = [
     "EpochPlan",
@@ -108,7 +115,7 @@ class FlipDataset(Dataset):
     """Wraps a dataset of batch-contract items; an index ``(i, flip)`` mirrors item ``i`` when ``flip``.
 
     The flip is :func:`sdca_models.data.hflip_item` (exact, about ``u = W/2``). Deciding it in the sampler
-    (:class:`sdca_models.distributed.EpochSampler`) instead of with a global RNG inside the dataset
+    (:class:`sdca_models.training.distributed.EpochSampler`) instead of with a global RNG inside the dataset
     makes the augmentation a function of (seed, epoch, index) only: the same in every worker process,
     under DDP, and after a resume.
     """
@@ -120,7 +127,7 @@ class FlipDataset(Dataset):
         return len(self.base)  # type: ignore[arg-type]
 
     def __getitem__(self, key: int | tuple[int, bool]) -> dict[str, Tensor]:
-        from .data import hflip_item
+        from sdca_models.data import hflip_item
 
         i, flip = key if isinstance(key, tuple) else (key, False)
         item = self.base[i]
@@ -146,7 +153,7 @@ class InMemoryDataset(Dataset):
 
 def build_datasets(cfg: TrainConfig) -> tuple[FlipDataset, Dataset]:
     """``(train, val)`` datasets of ``cfg.data`` (un-flipped CityUHK-X-BEV items; the sampler flips)."""
-    from .data import CityUHKBEV
+    from sdca_models.data import CityUHKBEV
 
     d = cfg.data
     split_file = d.split_file or None
@@ -174,7 +181,7 @@ def ensure_data(cfg: TrainConfig, env: D.DistEnv | None = None, progress: bool =
         return False
     made = False
     if env.is_main:
-        from .data.synthetic import SynthConfig, generate_dataset
+        from sdca_models.data.synthetic import SynthConfig, generate_dataset
 
         opts = dict(cfg.synth)
         preset = opts.pop("preset", "default")
@@ -326,12 +333,12 @@ def _batch_to(batch: Mapping[str, Tensor], device: torch.device, dtype: torch.dt
 
 
 class Trainer:
-    """One training run of :class:`~sdca_models.config.TrainConfig` (see the module docstring).
+    """One training run of :class:`~sdca_models.training.config.TrainConfig` (see the module docstring).
 
     Args:
         cfg: the run's configuration.
         resume: continue from ``out_dir/last.pt`` (error when it is missing or unreadable).
-        env: the distributed environment (default: :func:`sdca_models.distributed.init_distributed`).
+        env: the distributed environment (default: :func:`sdca_models.training.distributed.init_distributed`).
         progress: show tqdm bars (default ``cfg.log.progress``); only rank 0 shows them.
 
     Example:
@@ -520,7 +527,7 @@ class Trainer:
         return DDP(self.model, device_ids=ids, broadcast_buffers=not self.cfg.runtime.sync_bn)
 
     def _forward(self, net: nn.Module, batch: Mapping[str, Tensor], teacher: bool) -> dict[str, Tensor]:
-        from .data import camera_from_batch
+        from sdca_models.data import camera_from_batch
 
         image = batch["image"]
         if self.cfg.runtime.channels_last:
@@ -564,10 +571,9 @@ class Trainer:
     def validate(self, plan: EpochPlan) -> dict[str, float]:
         """Validation losses (with the epoch's loss weights) and SDCA metrics, mean over the val set."""
         from sdca_geom import SDCAAccumulator
-
-        from .bevnet import density
-        from .data import camera_from_batch, collate_sdca
-        from .evaluate import score_batch
+        from sdca_models.data import camera_from_batch, collate_sdca
+        from sdca_models.evaluation.evaluate import score_batch
+        from sdca_models.network.bevnet import density
 
         env, cfg = self.env, self.cfg
         self.model.eval()
@@ -614,7 +620,7 @@ class Trainer:
         """Train to the end of the last stage (or a budget); returns the run summary."""
         from tqdm import tqdm
 
-        from .data import collate_sdca
+        from sdca_models.data import collate_sdca
 
         cfg, env = self.cfg, self.env
         self._setup()
@@ -786,7 +792,7 @@ class Trainer:
 
     def _plot(self) -> None:
         try:
-            from .viz import plot_training_log
+            from sdca_models.training.plots import plot_training_log
 
             plot_training_log(self.log.records, self.out / "loss_curves.png")
         except Exception as exc:  # a plot must never cost a run

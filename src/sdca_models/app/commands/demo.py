@@ -65,7 +65,7 @@ def _run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from sdca_models import analytics as A
+    from sdca_models.app import analytics as A
     from sdca_models.data import CityUHKBEV, camera_from_batch, collate_sdca
     from sdca_models.data.synthetic import SynthConfig, generate_dataset
 
@@ -96,8 +96,8 @@ def _run(args: argparse.Namespace) -> int:
     # 2. analysis of every image
     model = None
     if args.checkpoint:
-        from sdca_models.checkpoint import CheckpointError
-        from sdca_models.train import load_model
+        from sdca_models.training.checkpoint import CheckpointError
+        from sdca_models.training.train import load_model
 
         try:
             model, ckpt = load_model(args.checkpoint)
@@ -119,7 +119,7 @@ def _run(args: argparse.Namespace) -> int:
                 [batch["world_points"][0, :k]], cam, tuple(batch["bev_map"].shape[-2:]), names=[names[i]]
             )
         else:
-            from sdca_models.bevnet import density
+            from sdca_models.network.bevnet import density
 
             with torch.no_grad():
                 pred = model(collate_sdca([norm[i]])["image"], cam.to(torch.float32))
@@ -146,7 +146,12 @@ def _run(args: argparse.Namespace) -> int:
     # 3. the evaluation protocol on the same images (Table 1 columns)
     table = ""
     if not args.no_eval:
-        from sdca_models.evaluate import baseline_predictor, evaluate, markdown_table, model_predictor
+        from sdca_models.evaluation.evaluate import (
+            baseline_predictor,
+            evaluate,
+            markdown_table,
+            model_predictor,
+        )
 
         ds = CityUHKBEV(data_dir, split=None, normalize=True)
         results = [

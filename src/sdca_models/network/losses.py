@@ -137,7 +137,7 @@ def bevnet_loss(
     """The total loss of BEV-Net and every term, each a 0-d tensor (keys :data:`LOSS_TERMS`).
 
     Args:
-        outputs: :meth:`sdca_models.bevnet.BEVNet.forward`'s dict: magnified ``bev_map``, ``head_map``,
+        outputs: :meth:`BEVNet.forward`'s dict: magnified ``bev_map``, ``head_map``,
             ``feet_map`` (a map the model does not produce — an ablated branch — is skipped), ``height``,
             ``pitch``.
         batch: the data layer's batch (``docs`` batch contract): ``bev_map``, ``head_map``,

@@ -12,8 +12,8 @@ import sys
 
 
 def _run(args: argparse.Namespace) -> int:
-    from sdca_models.checkpoint import CheckpointError
-    from sdca_models.config import ConfigError, load_config
+    from sdca_models.training.checkpoint import CheckpointError
+    from sdca_models.training.config import ConfigError, load_config
 
     overrides = list(args.set or [])
     if args.out is not None:
@@ -32,11 +32,11 @@ def _run(args: argparse.Namespace) -> int:
         print(f"sdca train: {exc}", file=sys.stderr)
         return 2
     if args.print_config:
-        from sdca_models.config import config_to_dict
+        from sdca_models.training.config import config_to_dict
 
         print(json.dumps(config_to_dict(cfg), indent=2))
         return 0
-    from sdca_models.train import train
+    from sdca_models.training.train import train
 
     try:
         summary = train(cfg, resume=args.resume, progress=False if args.quiet else None)

@@ -31,8 +31,7 @@ import torch
 from torch import Tensor, nn
 
 import sdca_geom as g
-
-from .config import EvalConfig
+from sdca_models.evaluation.protocol import EvalConfig
 
 __all__ = [
     "EvalResult",
@@ -63,14 +62,14 @@ def score_batch(
 
     Args:
         density: ``(B, 1, H_B, W_B)`` predicted people per BEV pixel (non-negative; a model's magnified
-            output divided by ``m`` and clamped at 0, :func:`sdca_models.bevnet.density`).
+            output divided by ``m`` and clamped at 0, :func:`sdca_models.network.bevnet.density`).
         batch: the data layer's batch (``bev_map``, camera keys, ``world_points``, ``num_people``).
-        cfg: protocol settings (:class:`sdca_models.config.EvalConfig`).
+        cfg: protocol settings (:class:`sdca_models.evaluation.protocol.EvalConfig`).
 
     Returns:
         :func:`sdca_geom.evaluate_sdca`'s per-image dict.
     """
-    from .data import camera_from_batch
+    from sdca_models.data import camera_from_batch
 
     cfg = cfg or EvalConfig()
     target = batch["bev_map"]
@@ -94,8 +93,8 @@ def model_predictor(
     model: nn.Module, teacher_forcing: bool = False, magnification: float = 100.0
 ) -> Predictor:
     """A predictor running a BEV-Net (eval mode, no gradients); ``teacher_forcing`` warps with the GT pose."""
-    from .bevnet import density
-    from .data import camera_from_batch
+    from sdca_models.data import camera_from_batch
+    from sdca_models.network.bevnet import density
 
     device = next(model.parameters()).device
 
@@ -111,8 +110,8 @@ def model_predictor(
 
 
 def baseline_predictor(name: str, model: nn.Module | None = None, **options: Any) -> Predictor:
-    """A predictor for :data:`sdca_models.baselines.BASELINES` ``name``."""
-    from .baselines import BASELINES, MODEL_BASELINES, baseline_bev
+    """A predictor for :data:`sdca_models.evaluation.baselines.BASELINES` ``name``."""
+    from sdca_models.evaluation.baselines import BASELINES, MODEL_BASELINES, baseline_bev
 
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(BASELINES)}")
@@ -177,7 +176,7 @@ def evaluate(
     """
     from tqdm import tqdm
 
-    from .data import camera_from_batch, collate_sdca
+    from sdca_models.data import camera_from_batch, collate_sdca
 
     cfg = cfg or EvalConfig()
     if batch_size < 1:
@@ -205,7 +204,7 @@ def evaluate(
             pose["height_abs_m"] += float((last["height"].cpu() - cam.height).abs().sum())
             pose["pitch_abs_deg"] += float((last["pitch"].cpu() - cam.pitch).abs().sum()) * 180 / math.pi
         if pictures and drawn < pictures and picture_dir is not None:
-            from .viz import save_sdca_picture
+            from sdca_models.evaluation.pictures import save_sdca_picture
 
             Path(picture_dir).mkdir(parents=True, exist_ok=True)
             for j, i in enumerate(idx):

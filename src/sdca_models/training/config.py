@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sdca_models.evaluation.protocol import EvalConfig
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -137,11 +139,11 @@ class DataConfig:
 
 @dataclass
 class ModelConfig:
-    """The network: a :data:`sdca_models.bevnet.PRESETS` name plus field overrides.
+    """The network: a :data:`sdca_models.network.bevnet.PRESETS` name plus field overrides.
 
     Attributes:
         preset: ``"bevnet"`` (the paper's), ``"bevnet-small"`` or ``"bevnet-tiny"``.
-        arch: :class:`sdca_models.bevnet.BEVNetConfig` fields replaced on the preset.
+        arch: :class:`sdca_models.network.bevnet.BEVNetConfig` fields replaced on the preset.
         vgg_weights, resnet_weights: optional local torchvision ImageNet weight files (``""`` = none).
     """
 
@@ -153,7 +155,7 @@ class ModelConfig:
 
 @dataclass
 class LossConfig:
-    """:class:`sdca_models.losses.LossWeights` (paper §4.4 defaults)."""
+    """:class:`sdca_models.network.losses.LossWeights` (paper §4.4 defaults)."""
 
     magnification: float = 100.0
     alpha: float = 1.25e-6
@@ -248,25 +250,6 @@ class LogConfig:
     progress: bool = True
     every_steps: int = 1
     plot: bool = True
-
-
-@dataclass
-class EvalConfig:
-    """How validation (and ``sdca evaluate``) scores the BEV maps with :func:`sdca_geom.evaluate_sdca`.
-
-    Attributes:
-        teacher_forcing: warp with the ground-truth pose (a diagnostic; the default predicts the pose).
-        gt_from: ``"points"`` (ground truth = the annotated feet world points) or ``"peaks"`` (the peaks
-            of the ground-truth BEV map).
-        safe_distance, risk_threshold, nms_size, peak_threshold: the protocol's constants.
-    """
-
-    teacher_forcing: bool = False
-    gt_from: str = "points"
-    safe_distance: float = 1.5
-    risk_threshold: float = 1.8
-    nms_size: int = 5
-    peak_threshold: float = 1e-3
 
 
 @dataclass
@@ -426,8 +409,8 @@ def _build(cls: type, data: Mapping[str, Any], path: str = "") -> Any:
 
 def _check(cfg: TrainConfig) -> None:
     """Range checks that need more than a type (each names the field)."""
-    from .bevnet import PRESETS, bevnet_config
-    from .losses import LossWeights
+    from sdca_models.network.bevnet import PRESETS, bevnet_config
+    from sdca_models.network.losses import LossWeights
 
     def bad(path: str, msg: str) -> None:
         raise ConfigError(f"{path}: {msg}")

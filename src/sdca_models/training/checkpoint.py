@@ -11,7 +11,7 @@ r"""Checkpoints that survive crashes, and the random-number-generator states for
 
 A checkpoint is a dict with ``format`` = :data:`FORMAT`, ``kind`` (``"full"``: everything to resume;
 ``"weights"``: a snapshot for evaluation), ``config`` (the run's config as a dict), ``model_config``
-(the :class:`sdca_models.bevnet.BEVNetConfig` as a dict), ``model`` (the state dict) and ``progress``;
+(the :class:`sdca_models.network.bevnet.BEVNetConfig` as a dict), ``model`` (the state dict) and ``progress``;
 full checkpoints add ``optimizer``, ``scheduler``, ``scaler`` and ``rng``.
 """
 
