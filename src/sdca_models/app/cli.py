@@ -9,6 +9,13 @@ from collections.abc import Sequence
 
 from sdca_models import __version__
 
+
+class UsageError(Exception):
+    """A user's mistake (an argument, a file, a value): :func:`main` prints ``sdca COMMAND: MESSAGE`` as
+    one line on stderr and returns 2, with no traceback. Raise it from any command with a message that
+    names the argument or file and says what was expected."""
+
+
 #: Subcommand modules under ``sdca_models.app.commands``; each defines ``register(subparsers)`` that adds
 #: its parser and sets ``func``. Add one line per command; the import stays cheap (heavy imports
 #: belong inside the command's function).
@@ -41,7 +48,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"sdca {args.command}: {exc}", file=sys.stderr)
+        return 2
 
 
 def entry() -> None:

@@ -67,6 +67,7 @@ from sdca_models.training.config import (
     config_from_dict,
     config_to_dict,
 )
+from sdca_models.training.runtime import use_channels_last
 
 __all__ = [
     "EpochPlan",
@@ -397,7 +398,8 @@ class Trainer:
         D.barrier(env)
         seed_everything(cfg.seed)
         model = build_model(cfg)
-        if cfg.runtime.channels_last:
+        self.channels_last = use_channels_last(cfg.runtime.channels_last, self.device)
+        if self.channels_last:
             model = model.to(memory_format=torch.channels_last)
         model.to(device=self.device, dtype=self.dtype)
         if env.distributed and cfg.runtime.sync_bn:
@@ -530,7 +532,7 @@ class Trainer:
         from sdca_models.data import camera_from_batch
 
         image = batch["image"]
-        if self.cfg.runtime.channels_last:
+        if self.channels_last:
             image = image.contiguous(memory_format=torch.channels_last)
         cam = camera_from_batch(batch).to(device=self.device, dtype=self.dtype)
         ctx = (
