@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from sdca_models.network.losses import (
     LOSS_TERMS,
+    MAGNIFICATION,
     BEVNetLoss,
     LossWeights,
     bevnet_loss,
@@ -25,6 +26,18 @@ TARGET = torch.tensor([[[[0.01, 0.0], [0.02, 0.03]]], [[[0.0, 0.0], [0.0, 1.0]]]
 PIXEL_MSE = 0.75
 # Counts: prediction / m sums to 0.10 and 1.00, targets 0.06 and 1.00: (0.04² + 0²) / 2.
 COUNT_MSE = 0.0008
+
+
+def test_magnification_is_the_papers_m_everywhere():
+    # §4.4: "We amplify ground-truth heatmaps by a factor of m = 100"; one constant feeds every default.
+    import inspect
+
+    from sdca_models.network.bevnet import density
+
+    assert MAGNIFICATION == 100.0
+    assert LossWeights().magnification == MAGNIFICATION
+    assert inspect.signature(heatmap_loss).parameters["magnification"].default == MAGNIFICATION
+    assert inspect.signature(density).parameters["magnification"].default == MAGNIFICATION
 
 
 class TestHeatmapLoss:

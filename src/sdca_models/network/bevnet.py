@@ -35,6 +35,7 @@ from sdca_models.network.backbones import (
     resnet,
     scaled_vgg_cfg,
 )
+from sdca_models.network.losses import MAGNIFICATION
 
 __all__ = [
     "BRANCHES",
@@ -362,7 +363,7 @@ class PlaneAttention(nn.Module):
         return attention_fuse(planes, logits)
 
 
-def density(heatmap: Tensor, magnification: float = 100.0) -> Tensor:
+def density(heatmap: Tensor, magnification: float = MAGNIFICATION) -> Tensor:
     """People per pixel from a magnified network heatmap: ``clamp(M̂ / m, min=0)``."""
     return (heatmap / magnification).clamp(min=0.0)
 

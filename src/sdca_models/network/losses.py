@@ -30,7 +30,19 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-__all__ = ["LOSS_TERMS", "BEVNetLoss", "LossWeights", "bevnet_loss", "heatmap_loss", "pose_loss"]
+__all__ = [
+    "LOSS_TERMS",
+    "MAGNIFICATION",
+    "BEVNetLoss",
+    "LossWeights",
+    "bevnet_loss",
+    "heatmap_loss",
+    "pose_loss",
+]
+
+#: The magnification ``m`` of the ground-truth heatmaps in the loss of §4.4: the network predicts
+#: ``m`` × people per pixel.
+MAGNIFICATION: float = 100.0
 
 #: Keys of the dict returned by :func:`bevnet_loss`, in logging order.
 LOSS_TERMS: tuple[str, ...] = (
@@ -54,7 +66,7 @@ LOSS_TERMS: tuple[str, ...] = (
 class LossWeights:
     """Every constant of the loss (paper §4.4 defaults)."""
 
-    magnification: float = 100.0
+    magnification: float = MAGNIFICATION
     alpha: float = 1.25e-6
     bev: float = 8.0
     head: float = 1.0
@@ -86,7 +98,7 @@ def _check_pair(pred: Tensor, target: Tensor, name: str) -> None:
 
 
 def heatmap_loss(
-    pred: Tensor, target: Tensor, magnification: float = 100.0, alpha: float = 1.25e-6
+    pred: Tensor, target: Tensor, magnification: float = MAGNIFICATION, alpha: float = 1.25e-6
 ) -> tuple[Tensor, Tensor, Tensor]:
     r"""``L_i`` of one heatmap: :math:`\mathrm{MSE}(\hat M, mM) + \alpha\,\mathrm{MSE}(g(\hat M/m), g(M))`.
 
