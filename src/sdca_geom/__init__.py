@@ -7,7 +7,7 @@ and the SDCA metrics. Batched, dtype/device preserving, differentiable; imports 
 numpy. Conventions: ``docs/geometry.md``.
 """
 
-from ._checks import PITCH_MAX, PITCH_MIN
+from ._checks import PITCH_MAX, PITCH_MIN, checks, checks_mode, set_checks
 from .camera import CITYUHK_FOV_DEG, GroundCamera, focal_from_fov
 from .heatmaps import BEVPoints, bev_points, heatmap_peaks, render_bev_map, render_heatmap
 from .homography import (
@@ -62,6 +62,8 @@ __all__ = [
     "bev_warp",
     "bev_warp_plan",
     "chamfer_distance",
+    "checks",
+    "checks_mode",
     "evaluate_sdca",
     "focal_from_fov",
     "global_risk",
@@ -78,6 +80,7 @@ __all__ = [
     "render_heatmap",
     "risk_map",
     "risk_mask",
+    "set_checks",
     "violating_pairs",
     "warp_homography",
     "world_from_bev",

@@ -1,25 +1,60 @@
-"""Input checks used at the public boundary of :mod:`sdca_geom`.
+"""The one check layer of :mod:`sdca_geom` (modelled on Kornia's ``kornia/core/check.py``).
 
-Every public function validates its arguments once, here, and then calls unchecked internals. The
-rules (the public contract, see ``docs/geometry.md``):
+Every public function of the package validates its arguments here, once, at the boundary, and then calls
+unchecked internals. There are two kinds of checks (the policy is ``docs/geometry.md``, "Validation"):
 
-* Camera arguments (height, pitch, fu, fv, uc, vc) are Python numbers, 0-d tensors or 1-d tensors of
-  length ``B`` (or 1). They broadcast to a common ``(B,)``; with no batched argument ``B = 1``.
-* The floating dtype and device of the result come from the tensor arguments; Python numbers adopt
-  them. With no tensor argument the default dtype on the CPU is used. Integer or boolean tensors, two
-  different floating dtypes, or two devices are rejected (a silent promotion usually hides a bug).
+* **Structure** — types, shapes by dimension names (:func:`check_shape`, ``["B", "1", "H", "W"]``),
+  dtypes, devices and Python-number arguments (:func:`check_number`, :func:`check_size`). They read Python
+  attributes only: nothing waits on the device, and under :func:`torch.compile` they are evaluated once,
+  while tracing. They always run, since without them a wrong shape fails far away or broadcasts silently.
+* **Values** — finiteness, signs, ranges of tensor *contents* (:func:`check_value` and the helpers built
+  on it). They never wait on an accelerator:
+
+  ===============================  ===========================================================================
+  where                            what a failing check does
+  ===============================  ===========================================================================
+  eager, tensor on the CPU         read on the host (nothing to wait for): ``ValueError`` naming the argument,
+                                   what was expected and the offending values, during the call
+  eager, tensor on an accelerator  ``torch._assert_async``: the call returns at once; a failing check raises
+                                   ``RuntimeError`` with the same sentence (no values) at the next
+                                   synchronisation (on CUDA a device-side assert, after which the CUDA
+                                   context is unusable)
+  ``torch.compile`` (any device)   ``torch._assert_async`` inside the graph (no graph break); on the CPU the
+                                   compiled call raises ``RuntimeError`` with the sentence
+  ===============================  ===========================================================================
+
+The switch (process-wide): the environment variable ``SDCA_CHECKS`` read at import — ``1``/``on`` (the
+default), ``0``/``off`` (value checks skipped), ``sync`` (value checks read on the host on every device in
+eager mode, for the full ``ValueError`` on CUDA while debugging) — and at run time :func:`set_checks` or the
+context manager :func:`checks`. Only the value checks are switched; under ``torch.compile`` a change of mode
+recompiles (Dynamo guards on it).
+
+Camera arguments (the public contract):
+
+* height, pitch, fu, fv, uc, vc are Python numbers, 0-d tensors or 1-d tensors of length ``B`` (or 1). They
+  broadcast to a common ``(B,)``; with no batched argument ``B = 1``.
+* The floating dtype and device of the result come from the tensor arguments; Python numbers adopt them.
+  With no tensor argument the default dtype on the CPU is used. Integer or boolean tensors, two different
+  floating dtypes, or two devices are rejected (a silent promotion usually hides a bug).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import os
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from numbers import Real
+from typing import Literal
 
 import torch
 from torch import Tensor
 
 ArgLike = float | int | Tensor
+#: A plane-height argument: a number, a sequence of numbers (a group) or a tensor.
+PlaneHeightLike = float | int | Sequence[float] | Tensor
+CheckMode = Literal["on", "off", "sync"]
 
 #: Smallest pitch (radians) accepted by the checked functions: below it ``cot(pitch)`` and the BEV scale
 #: grow past 1e3 * height and the geometry stops being meaningful (and float32 products can overflow).
@@ -28,6 +63,319 @@ PITCH_MIN = 1e-3
 PITCH_MAX = math.pi / 2
 # float32(pi/2) rounds up by 4.4e-8, so a float32 tensor holding math.pi/2 must still pass.
 _PITCH_TOL = 1e-6
+
+# --------------------------------------------------------------------------------------------------
+# The switch.
+# --------------------------------------------------------------------------------------------------
+
+#: Environment variable read at import: ``1``/``on`` (default), ``0``/``off``, ``sync``.
+CHECKS_ENV = "SDCA_CHECKS"
+_MODES: dict[str, CheckMode] = {
+    "1": "on",
+    "on": "on",
+    "true": "on",
+    "yes": "on",
+    "0": "off",
+    "off": "off",
+    "false": "off",
+    "no": "off",
+    "sync": "sync",
+}
+
+
+def _mode_from(value: object, name: str) -> CheckMode:
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    mode = _MODES.get(str(value).strip().lower()) if isinstance(value, str) else None
+    if mode is None:
+        raise ValueError(f"{name} must be one of 'on', 'off', 'sync' (or True/False), got {value!r}")
+    return mode
+
+
+def _mode_from_env() -> CheckMode:
+    raw = os.environ.get(CHECKS_ENV)
+    if raw is None or raw.strip() == "":
+        return "on"
+    try:
+        return _mode_from(raw, CHECKS_ENV)
+    except ValueError as err:
+        warnings.warn(f"{err}; keeping the checks on", RuntimeWarning, stacklevel=2)
+        return "on"
+
+
+_MODE: CheckMode = _mode_from_env()
+
+
+def checks_mode() -> CheckMode:
+    """The current mode of the value checks: ``"on"``, ``"off"`` or ``"sync"``."""
+    return _MODE
+
+
+def set_checks(mode: CheckMode | bool) -> CheckMode:
+    """Set the mode of the value checks process-wide (``True`` is ``"on"``, ``False`` ``"off"``).
+
+    Returns:
+        the previous mode, to restore it.
+    """
+    global _MODE
+    previous, _MODE = _MODE, _mode_from(mode, "mode")
+    return previous
+
+
+@contextmanager
+def checks(mode: CheckMode | bool) -> Iterator[None]:
+    """Run a block with the value checks in ``mode`` (e.g. ``with checks(False):``), then restore them.
+
+    Example:
+        >>> import sdca_geom
+        >>> with sdca_geom.checks(False):
+        ...     sdca_geom.checks_mode()
+        'off'
+    """
+    previous = set_checks(mode)
+    try:
+        yield
+    finally:
+        set_checks(previous)
+
+
+# --------------------------------------------------------------------------------------------------
+# Value checks: never wait on an accelerator.
+# --------------------------------------------------------------------------------------------------
+
+
+def _describe(values: Tensor, ok: Tensor) -> str:
+    """The offending values in one short phrase (all values when there are few)."""
+    v = values.detach()
+    if v.numel() <= 8:
+        return f"got {v.cpu().tolist()}"
+    bad = v[~ok.broadcast_to(v.shape)]
+    first = bad.reshape(-1)[0].item() if bad.numel() else None
+    return f"got {bad.numel()} such values of {v.numel()}, the first {first}"
+
+
+def check_value(
+    ok: Tensor,
+    message: str,
+    got: Tensor | Callable[[], str] | None = None,
+    error: type[Exception] = ValueError,
+) -> None:
+    """Require every element of the bool tensor ``ok``; ``message`` says which argument and what it must be.
+
+    ``got`` (the checked values, same shape as ``ok``, or a function returning the phrase) is only used to
+    build the eager CPU message, after a failure. See the module docstring for what each mode and device
+    does; an empty ``ok`` passes.
+    """
+    if _MODE == "off":
+        return
+    if torch.compiler.is_compiling():
+        torch._assert_async(ok.all(), message)
+        return
+    kind = ok.device.type
+    if kind == "meta":  # no values to check
+        return
+    if kind == "cpu" or _MODE == "sync":
+        if not bool(ok.all()):
+            if got is None:
+                raise error(message)
+            tail = got() if callable(got) else _describe(got, ok)
+            raise error(f"{message}, {tail}")
+        return
+    torch._assert_async(ok.all(), message)
+
+
+def check_finite(**tensors: Tensor) -> None:
+    """Each named tensor holds finite values only (``"{name} must be finite, got [...]"``)."""
+    for name, t in tensors.items():
+        check_value(torch.isfinite(t), f"{name} must be finite", t)
+
+
+def check_positive(**tensors: Tensor) -> None:
+    """Each named tensor is ``> 0`` everywhere (``"{name} must be > 0, got [...]"``)."""
+    for name, t in tensors.items():
+        check_value(t > 0, f"{name} must be > 0", t)
+
+
+def check_nonnegative(what: str = "", **tensors: Tensor) -> None:
+    """Each named tensor is ``>= 0`` everywhere; ``what`` explains why (appended to the message)."""
+    for name, t in tensors.items():
+        check_value(t >= 0, f"{name} must be non-negative{what}", lambda t=t: f"got a minimum of {t.min():g}")
+
+
+def check_pitch(pitch: Tensor, name: str = "pitch") -> None:
+    """``pitch`` lies in ``[PITCH_MIN, PITCH_MAX]`` radians."""
+    ok = (pitch >= PITCH_MIN) & (pitch <= PITCH_MAX + _PITCH_TOL)
+    check_value(
+        ok, f"{name} must lie in [{PITCH_MIN:g}, pi/2] radians (below the horizon, positive downwards)", pitch
+    )
+
+
+def check_camera(height: Tensor, pitch: Tensor, **intrinsics: Tensor) -> None:
+    """Domain checks shared by the public geometry functions: all finite, ``height > 0``, the pitch in
+    ``[PITCH_MIN, PITCH_MAX]``, the focal lengths ``fu``, ``fv`` ``> 0``."""
+    check_finite(height=height, pitch=pitch, **intrinsics)
+    check_positive(height=height)
+    check_pitch(pitch)
+    focal = {k: v for k, v in intrinsics.items() if k in ("fu", "fv")}
+    if focal:
+        check_positive(**focal)
+
+
+def check_result_finite(result: Tensor, arguments: str) -> None:
+    """A computed matrix or map is finite: inputs too large for the dtype overflow it silently otherwise."""
+    check_value(
+        torch.isfinite(result),
+        f"{arguments} give a non-finite result in {result.dtype}: their magnitudes overflow the dtype "
+        "(use float64 or realistic values)",
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# Structure checks: Python attributes only.
+# --------------------------------------------------------------------------------------------------
+
+
+def shape_spec(shape: Sequence[str]) -> str:
+    """``["B", "N", "2"]`` → ``"(B, N, 2)"``."""
+    return "(" + ", ".join(shape) + ")"
+
+
+def check_shape(
+    x: Tensor, name: str, shape: Sequence[str], sizes: dict[str, int] | None = None
+) -> dict[str, int]:
+    """Match ``x.shape`` against a pattern of dimension names and fixed sizes, e.g. ``["B", "1", "H", "W"]``.
+
+    A digit entry must equal its dimension; a named entry takes the size of its dimension and must agree
+    with an earlier entry of the same name in this pattern or in ``sizes`` (names bound by earlier checks,
+    e.g. the batch size of another argument); a trailing ``"..."`` matches any number of dimensions.
+
+    Returns:
+        ``sizes`` updated with the names bound here (a new dict).
+
+    Raises:
+        ValueError: ``"{name} must have shape (B, N, 2), got (3, 2)"``, with the bound sizes spelled out
+        (``"(B, N) = (2, 3)"``) where a name disagrees.
+    """
+    bound = dict(sizes or {})
+    dims = list(shape)
+    rest = bool(dims) and dims[-1] == "..."
+    if rest:
+        dims = dims[:-1]
+    got = tuple(x.shape)
+    spec = shape_spec(shape)
+    if (len(got) < len(dims)) if rest else (len(got) != len(dims)):
+        raise ValueError(f"{name} must have shape {spec}, got {got}")
+    new = dict(bound)
+    for dim, size in zip(dims, got, strict=False):
+        if dim.isdigit():
+            if size != int(dim):
+                raise ValueError(f"{name} must have shape {spec}, got {got}")
+        elif dim in new and new[dim] != size:
+            want = shape_spec([str(new.get(d, d)) for d in dims] + (["..."] if rest else []))
+            raise ValueError(f"{name} must have shape {spec} = {want}, got {got}")
+        else:
+            new[dim] = size
+    return new
+
+
+def check_tensor(
+    x: object,
+    name: str,
+    shape: Sequence[str] | None = None,
+    *,
+    dtype: Literal["floating", "bool"] | torch.dtype | None = None,
+    sizes: dict[str, int] | None = None,
+) -> dict[str, int]:
+    """``x`` is a tensor (``TypeError``), of ``shape`` (:func:`check_shape`, ``ValueError``) and ``dtype``
+    (``"floating"``, ``"bool"`` or a dtype; ``TypeError``).
+
+    Returns:
+        the dimension sizes bound by ``shape`` (see :func:`check_shape`).
+    """
+    if not isinstance(x, Tensor):
+        what = f" of shape {shape_spec(shape)}" if shape is not None else ""
+        kind = "a bool tensor" if dtype == "bool" else "a tensor"
+        raise TypeError(f"{name} must be {kind}{what}, got {type(x).__name__}")
+    if dtype == "floating":
+        if not x.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+    elif dtype == "bool":
+        if x.dtype != torch.bool:
+            raise TypeError(f"{name} must be a bool tensor, got dtype {x.dtype}")
+    elif dtype is not None and x.dtype != dtype:
+        raise TypeError(f"{name} must have dtype {dtype}, got {x.dtype}")
+    return check_shape(x, name, shape, sizes) if shape is not None else dict(sizes or {})
+
+
+def check_same(**tensors: Tensor) -> None:
+    """The named tensors share one dtype (``TypeError``) and one device (``ValueError``)."""
+    items = list(tensors.items())
+    (n0, t0), rest = items[0], items[1:]
+    for name, t in rest:
+        if t.dtype != t0.dtype:
+            raise TypeError(f"{name} has dtype {t.dtype} but {n0} has {t0.dtype}: pass both in one dtype")
+        if t.device != t0.device:
+            raise ValueError(f"{name} is on {t.device} but {n0} is on {t0.device}: pass both on one device")
+
+
+def check_number(
+    value: object,
+    name: str,
+    *,
+    integer: bool = False,
+    gt: float | None = None,
+    ge: float | None = None,
+    odd: bool = False,
+    what: str | None = None,
+) -> float:
+    """A Python number argument (not a bool, not a tensor): finite, optionally an integer, ``> gt``,
+    ``>= ge``, odd.
+
+    ``what`` is the expectation in words (default: built from the constraints); the message is
+    ``"{name} must be {what}, got {value!r}"`` — ``TypeError`` for a wrong type, ``ValueError`` for a wrong
+    value.
+
+    Returns:
+        the value as ``float`` (``int`` when ``integer``).
+    """
+    if what is None:
+        parts = ["an odd integer" if odd else "an integer" if integer else "a finite number"]
+        if gt is not None:
+            parts.append(f"> {gt:g}")
+        if ge is not None:
+            parts.append(f">= {ge:g}")
+        what = " ".join(parts)
+    kinds = (int,) if integer else (Real,)
+    if isinstance(value, bool) or not isinstance(value, kinds) or isinstance(value, Tensor):
+        raise TypeError(f"{name} must be {what}, got {value!r}")
+    ok = math.isfinite(value)
+    ok = ok and (gt is None or value > gt) and (ge is None or value >= ge) and (not odd or value % 2 == 1)
+    if not ok:
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def check_size(size: object, name: str = "bev_size") -> tuple[int, int]:
+    """``(H, W)``: two positive Python integers (or integer tensors of one element each)."""
+    if isinstance(size, Tensor):
+        size = size.tolist()
+    if (
+        not isinstance(size, Sequence)
+        or isinstance(size, str)
+        or len(size) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
+    ):
+        raise ValueError(f"{name} must be two positive integers (H_B, W_B), got {size!r}")
+    return int(size[0]), int(size[1])
+
+
+#: The name used by :mod:`sdca_geom.warp` (kept).
+bev_size_tuple = check_size
+
+
+# --------------------------------------------------------------------------------------------------
+# Camera arguments.
+# --------------------------------------------------------------------------------------------------
 
 
 def resolve_dtype_device(named: dict[str, object]) -> tuple[torch.dtype, torch.device]:
@@ -65,7 +413,7 @@ def resolve_dtype_device(named: dict[str, object]) -> tuple[torch.dtype, torch.d
 def camera_tensors(
     named: dict[str, ArgLike], extra: dict[str, object] | None = None
 ) -> tuple[list[Tensor], int]:
-    """Convert camera arguments to tensors of a common shape ``(B,)``.
+    """Convert camera arguments to tensors of a common shape ``(B,)`` (structure checks only).
 
     Args:
         named: ordered mapping ``name -> value`` of the camera arguments.
@@ -103,72 +451,45 @@ def camera_tensors(
     return out, batch
 
 
-def _stacked(tensors: dict[str, Tensor]) -> Tensor | None:
-    """The tensors stacked into one when they share a shape, dtype and device (one check, one sync)."""
-    ts = list(tensors.values())
-    first = ts[0] if ts else None
-    if len(ts) < 2 or any(
-        (t.shape, t.dtype, t.device) != (first.shape, first.dtype, first.device) for t in ts
-    ):
-        return None
-    return torch.stack([t.detach() for t in ts])
+def camera_args(
+    named: dict[str, ArgLike],
+    extra: dict[str, object] | None = None,
+    batch: int | None = None,
+    batch_of: str = "points",
+) -> tuple[dict[str, Tensor], int]:
+    """:func:`camera_tensors` followed by :func:`check_camera`: the checked ``(B,)`` camera tensors by name.
 
-
-def check_finite(**tensors: Tensor) -> None:
-    both = _stacked(tensors)
-    if both is not None and bool(torch.isfinite(both).all()):
-        return
-    for name, t in tensors.items():
-        if not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{name} must be finite, got {t.detach().cpu().tolist()}")
-
-
-def check_positive(**tensors: Tensor) -> None:
-    both = _stacked(tensors)
-    if both is not None and bool((both > 0).all()):
-        return
-    for name, t in tensors.items():
-        if not bool((t > 0).all()):
-            raise ValueError(f"{name} must be > 0, got {t.detach().cpu().tolist()}")
-
-
-def check_pitch(pitch: Tensor, name: str = "pitch") -> None:
-    ok = (pitch >= PITCH_MIN) & (pitch <= PITCH_MAX + _PITCH_TOL)
-    if not bool(ok.all()):
-        raise ValueError(
-            f"{name} must lie in [{PITCH_MIN:g}, pi/2] radians (below the horizon, positive downwards), "
-            f"got {pitch.detach().cpu().tolist()}"
+    With ``batch`` (the batch size of the tensor argument ``batch_of``) a camera batch of 1 broadcasts to
+    it and any other size raises ``"points have batch size 2 but the camera arguments have 3"``. ``vc``
+    must be ``> 0`` wherever it is given: the image is ``2 vc`` rows high, which fixes the BEV scale
+    (``docs/geometry.md``), and the warp requires the same.
+    """
+    tensors, b = camera_tensors(named, extra)
+    if batch is not None:
+        if b not in (1, batch):
+            raise ValueError(f"{batch_of} have batch size {batch} but the camera arguments have {b}")
+        tensors = [t.expand(batch) for t in tensors]
+        b = batch
+    cam = dict(zip(named.keys(), tensors, strict=True))
+    rest = {k: v for k, v in cam.items() if k not in ("height", "pitch")}
+    check_camera(cam["height"], cam["pitch"], **rest)
+    if "vc" in cam:
+        check_value(
+            cam["vc"] > 0,
+            "vc must be > 0 (the principal point row; the image is 2 vc rows high, the BEV scale needs it)",
+            cam["vc"],
         )
-
-
-def check_camera(height: Tensor, pitch: Tensor, **intrinsics: Tensor) -> None:
-    """Domain checks shared by the public geometry functions (one host sync per call)."""
-    check_finite(height=height, pitch=pitch, **intrinsics)
-    check_positive(height=height)
-    check_pitch(pitch)
-    focal = {k: v for k, v in intrinsics.items() if k in ("fu", "fv")}
-    if focal:
-        check_positive(**focal)
-
-
-def bev_size_tuple(bev_size: object, name: str = "bev_size") -> tuple[int, int]:
-    """Validate ``(H_B, W_B)``: two positive Python integers (or integer tensors of one element)."""
-    if isinstance(bev_size, Tensor):
-        bev_size = bev_size.tolist()
-    if (
-        not isinstance(bev_size, Sequence)
-        or isinstance(bev_size, str)
-        or len(bev_size) != 2
-        or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in bev_size)
-    ):
-        raise ValueError(f"{name} must be two positive integers (H_B, W_B), got {bev_size!r}")
-    return int(bev_size[0]), int(bev_size[1])
+    return cam, b
 
 
 def plane_heights_tensor(
-    plane_height: object, batch: int, dtype: torch.dtype, device: torch.device, name: str = "plane_height"
+    plane_height: PlaneHeightLike,
+    batch: int,
+    dtype: torch.dtype,
+    device: torch.device,
+    name: str = "plane_height",
 ) -> tuple[Tensor, bool]:
-    """Normalise a plane-height argument.
+    """Normalise a plane-height argument (structure checks only; see :func:`check_finite`).
 
     Returns:
         ``(heights, grouped)``: ``heights`` of shape ``(B, 1)`` when ``grouped`` is False (a scalar was
