@@ -112,3 +112,83 @@ def test_bad_input():
         A.analyze_bev_maps(torch.zeros(8, 8), _camera(1))
     with pytest.raises(ValueError, match="one \\(K, 2\\) tensor per camera"):
         A.analyze_world_points([], _camera(1), (8, 8))
+
+
+def _crowd(n_side: int = 21):
+    """``n_side × (n_side + 1)`` people on a 5 cm grid: every two closer than 1.5 m (diagonal 1.45 m)."""
+    cam = g.GroundCamera.from_fov(torch.tensor([6.0], dtype=F64), torch.tensor([0.8], dtype=F64), (96, 128))
+    xc = float(cam.bev_center()[0, 0])
+    xs, ys = np.meshgrid(np.arange(n_side) * 0.05, np.arange(n_side + 1) * 0.05, indexing="ij")
+    world = torch.tensor(np.stack([xc + xs.ravel(), ys.ravel() - 0.5], -1), dtype=F64)
+    (rep,), maps = A.analyze_world_points([world], cam, (96, 128))
+    return cam, rep, maps, world.numpy()
+
+
+class TestManyPairs:
+    """A dense crowd (~100k pairs closer than d0): bounded JSON and pictures, exact totals."""
+
+    @pytest.fixture(scope="class")
+    def crowd(self):
+        return _crowd()
+
+    def test_all_pairs_are_counted(self, crowd):
+        _, rep, _, world = crowd
+        n = len(world)
+        assert rep.num_people == n == 462
+        assert rep.num_violating_pairs == n * (n - 1) // 2 == 106_491
+
+    def test_json_lists_the_closest_pairs_and_the_total(self, crowd):
+        _, rep, _, world = crowd
+        d = rep.to_dict()
+        assert d["num_violating_pairs"] == 106_491 and d["violating_pairs_truncated"] is True
+        listed = d["violating_pairs"]
+        assert len(listed) == A.MAX_JSON_PAIRS
+        assert [(p["i"], p["j"]) for p in listed] == sorted((p["i"], p["j"]) for p in listed)
+        # the listed distances are the smallest ones (numpy brute force over all pairs)
+        dist = np.linalg.norm(world[:, None] - world[None], axis=-1)[np.triu_indices(len(world), 1)]
+        np.testing.assert_allclose(
+            sorted(p["distance_m"] for p in listed), np.sort(dist)[: A.MAX_JSON_PAIRS], atol=1e-9
+        )
+        for p in listed[:50]:
+            assert p["distance_m"] == pytest.approx(np.linalg.norm(world[p["i"]] - world[p["j"]]))
+        # every pair is in the CSV
+        rows = A.pairs_csv([rep]).splitlines()
+        assert rows[0] == "image,i,j,distance_m" and len(rows) == 1 + 106_491
+
+    def test_small_reports_list_every_pair(self):
+        cam = _camera()
+        xc = float(cam.bev_center()[0, 0])
+        world = torch.tensor([[xc, 0.0], [xc + 1.0, 0.0], [xc + 0.5, 0.2]], dtype=F64)
+        (rep,), _ = A.analyze_world_points([world], cam, (384, 512))
+        d = rep.to_dict()
+        assert d["num_violating_pairs"] == 3 and d["violating_pairs_truncated"] is False
+        assert [(p["i"], p["j"]) for p in d["violating_pairs"]] == [(0, 1), (0, 2), (1, 2)]
+
+    def test_picture_draws_a_bounded_collection(self, crowd, tmp_path, monkeypatch):
+        import time
+
+        from matplotlib.collections import LineCollection
+
+        cam, rep, maps, _ = crowd
+        figs = []
+        save = A._save
+
+        def keep(fig, path):
+            figs.append(fig)
+            return save(fig, path)
+
+        monkeypatch.setattr(A, "_save", keep)
+        img = np.zeros((96, 128, 3), dtype=np.uint8)
+        t0 = time.perf_counter()
+        path = A.save_analysis_picture(img, cam, maps, rep, tmp_path / "crowd.png")
+        elapsed = time.perf_counter() - t0
+        assert path.read_bytes()[:4] == b"\x89PNG"
+        (fig,) = figs
+        image_ax, bev_ax = fig.axes[:2]  # then the colour bar
+        for ax in (image_ax, bev_ax):
+            cols = [c for c in ax.collections if isinstance(c, LineCollection)]
+            assert sum(len(c.get_segments()) for c in cols) == A.MAX_DRAWN_PAIRS
+            assert len(ax.lines) <= 2  # the view outline and the scale bar, not one line per pair
+            assert len(ax.texts) <= 1  # no per-pair distance labels
+        assert "showing 2,000 of 106,491 pairs" in image_ax.get_title()
+        assert elapsed < 60  # a guard against the hang (one ax.plot per pair took minutes)

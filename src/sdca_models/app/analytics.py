@@ -15,6 +15,16 @@ Two ways of counting people close to someone, reported side by side:
   fractional (the Gaussian spreads over ``σ`` BEV pixels, and a person at the map's edge loses part of
   the disc), and includes the person themself (≈ 1 alone).
 * ``neighbours`` — the exact number of other people closer than ``d0``, from the world positions.
+
+Pairs closer than the safe distance grow with the square of the crowd (a low camera over a dense crowd
+gives hundreds of thousands), so what is written and drawn is bounded while the totals stay exact:
+
+* :meth:`ImageReport.to_dict` (``images.json``) lists at most :data:`MAX_JSON_PAIRS` pairs per image —
+  the closest, in ``(i, j)`` order — with ``num_violating_pairs`` (the total) and
+  ``violating_pairs_truncated``; :func:`pairs_csv` (``pairs.csv``) lists every pair, one line each, for
+  programs that need them all.
+* :func:`save_analysis_picture` draws at most :data:`MAX_DRAWN_PAIRS` pairs (the closest), as one line
+  collection per view, and says "showing K of P pairs" in the picture when it leaves some out.
 """
 
 from __future__ import annotations
@@ -25,7 +35,7 @@ import json
 import math
 import os
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +52,8 @@ __all__ = [
     "Summary",
     "analyze_bev_maps",
     "analyze_world_points",
+    "closest_pairs",
+    "pairs_csv",
     "people_csv",
     "save_analysis_picture",
     "save_risk_histogram",
@@ -50,6 +62,26 @@ __all__ = [
 
 #: Rules "no gathering of k or more people" whose compliance share is reported (the paper uses 2 and 5).
 COMPLIANCE_RULES = (2, 5)
+
+#: At most this many violating pairs per image in :meth:`ImageReport.to_dict` (the closest ones).
+MAX_JSON_PAIRS = 1000
+
+#: At most this many violating pairs drawn per picture (the closest ones).
+MAX_DRAWN_PAIRS = 2000
+
+
+def closest_pairs(pairs: Sequence[tuple[int, int, float]], limit: int) -> list[tuple[int, int, float]]:
+    """The ``limit`` closest of ``pairs`` ``(i, j, distance_m)`` (ties by ``(i, j)``), in ``(i, j)`` order.
+
+    All of them, in ``(i, j)`` order, when there are at most ``limit``.
+    """
+    if limit < 0:
+        raise ValueError(f"limit must be >= 0, got {limit}")
+    if len(pairs) <= limit:
+        return sorted(pairs)
+    arr = np.asarray([(p[2], p[0], p[1]) for p in pairs], dtype=np.float64).reshape(-1, 3)
+    order = np.lexsort((arr[:, 2], arr[:, 1], arr[:, 0]))[:limit]
+    return sorted(pairs[k] for k in order.tolist())
 
 
 @dataclass
@@ -82,9 +114,26 @@ class ImageReport:
     safe_distance_m: float
     risk_threshold: float
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["violating_pairs"] = [{"i": i, "j": j, "distance_m": dist} for i, j, dist in self.violating_pairs]
+    @property
+    def num_violating_pairs(self) -> int:
+        return len(self.violating_pairs)
+
+    def to_dict(self, max_pairs: int = MAX_JSON_PAIRS) -> dict:
+        """JSON-ready: every field, with at most ``max_pairs`` violating pairs (the closest, in ``(i, j)``
+        order), ``num_violating_pairs`` (all of them) and ``violating_pairs_truncated``."""
+        d: dict = {}
+        for f in fields(self):
+            if f.name == "people":
+                d["people"] = [asdict(p) for p in self.people]
+            elif f.name == "violating_pairs":
+                shown = closest_pairs(self.violating_pairs, max_pairs)
+                d["num_violating_pairs"] = self.num_violating_pairs
+                d["violating_pairs"] = [{"i": i, "j": j, "distance_m": dist} for i, j, dist in shown]
+                d["violating_pairs_truncated"] = len(shown) < self.num_violating_pairs
+            elif f.name == "compliance":
+                d["compliance"] = dict(self.compliance)
+            else:
+                d[f.name] = getattr(self, f.name)
         return d
 
 
@@ -343,6 +392,16 @@ def people_csv(reports: Iterable[ImageReport]) -> str:
     return buf.getvalue()
 
 
+def pairs_csv(reports: Iterable[ImageReport]) -> str:
+    """Every violating pair of every image, one row each: image, ``i``, ``j`` (person ids), distance in m."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["image", "i", "j", "distance_m"])
+    for r in reports:
+        w.writerows((r.image, i, j, round(d, 4)) for i, j, d in r.violating_pairs)
+    return buf.getvalue()
+
+
 def write_json(path: str | os.PathLike, obj: object) -> Path:
     """Write JSON atomically (temp file, then rename)."""
     path = Path(path)
@@ -374,17 +433,23 @@ def save_analysis_picture(
     report: ImageReport,
     path: str | os.PathLike,
     title: str | None = None,
+    max_pairs: int = MAX_DRAWN_PAIRS,
 ) -> Path:
     """Draw one report: the photo with the risk map back-projected onto the ground, people coloured by their
     risk and red lines between people closer than the safe distance (paper Fig. 1, 7); beside it the BEV
     map with the risk mask, the same pairs and their distances in metres, and a 5 m scale bar.
 
+    The pairs are one line collection per view, at most ``max_pairs`` of them (the closest); when some are
+    left out the picture says "showing K of P pairs".
+
     Args:
         image: ``(H, W, 3)`` uint8 RGB.
         camera: one camera (batch of 1), intrinsics in pixels of ``image``.
         bev_map: ``(1, 1, H_B, W_B)`` density the report was made from.
+        max_pairs: the most violating pairs drawn.
     """
     plt = _plt()
+    from matplotlib.collections import LineCollection
     from matplotlib.colors import LinearSegmentedColormap
 
     H, W = image.shape[:2]
@@ -404,8 +469,10 @@ def save_analysis_picture(
         o = outlines[0].numpy()
         ax.plot(*np.vstack([o, o[:1]]).T, color="red", lw=1)
     pts = {p.id: p for p in report.people}
-    for i, j, _ in report.violating_pairs:
-        ax.plot([pts[i].u_img, pts[j].u_img], [pts[i].v_img, pts[j].v_img], color="red", lw=1.2)
+    drawn = closest_pairs(report.violating_pairs, max_pairs)
+    if drawn:
+        segments = [[(pts[i].u_img, pts[i].v_img), (pts[j].u_img, pts[j].v_img)] for i, j, _ in drawn]
+        ax.add_collection(LineCollection(segments, colors="red", linewidths=1.2))
     if report.people:
         sc = ax.scatter(
             [p.u_img for p in report.people],
@@ -423,12 +490,14 @@ def save_analysis_picture(
     ax.set_xlim(-0.5, W - 0.5)
     ax.set_ylim(H - 0.5, -0.5)
     ax.set_axis_off()
-    ax.set_title(
+    caption = (
         title
         or f"{report.image}: {report.num_people} people, {report.num_in_violation} closer than "
-        f"{report.safe_distance_m:g} m to someone, global risk {report.global_risk_per_m2:.3f}/m²",
-        fontsize=9,
+        f"{report.safe_distance_m:g} m to someone, global risk {report.global_risk_per_m2:.3f}/m²"
     )
+    if len(drawn) < report.num_violating_pairs:
+        caption += f"\nshowing {len(drawn):,} of {report.num_violating_pairs:,} pairs (the closest)"
+    ax.set_title(caption, fontsize=9)
 
     ax = axes[1]
     ax.imshow(
@@ -438,10 +507,12 @@ def save_analysis_picture(
     if mask.any():
         ax.contour(mask.astype(float), levels=[0.5], colors="red", linewidths=1)
     ax.contour(roi[0].numpy().astype(float), levels=[0.5], colors="tab:blue", linewidths=0.8, linestyles="--")
-    for i, j, d in report.violating_pairs:
-        a, b = pts[i], pts[j]
-        ax.plot([a.u_bev, b.u_bev], [a.v_bev, b.v_bev], color="red", lw=1)
-        if len(report.violating_pairs) <= 25:
+    if drawn:
+        segments = [[(pts[i].u_bev, pts[i].v_bev), (pts[j].u_bev, pts[j].v_bev)] for i, j, _ in drawn]
+        ax.add_collection(LineCollection(segments, colors="red", linewidths=1))
+    if len(drawn) <= 25:
+        for i, j, d in drawn:
+            a, b = pts[i], pts[j]
             ax.text((a.u_bev + b.u_bev) / 2, (a.v_bev + b.v_bev) / 2, f"{d:.1f}", color="red", fontsize=6)
     if report.people:
         ax.scatter(
