@@ -5,7 +5,7 @@ Subcommands:
 * ``settings CONFIG`` — print the acceptance settings of the config's ``[notes.acceptance]`` table as
   shell assignments (``eval "$(python benchmarks/acceptance.py settings CONFIG)"``).
 * ``data CONFIG [--set K=V ...]`` — generate ``data.root`` from the config's ``[synth]`` table unless it
-  already holds scene files (:func:`sdca_models.training.train.ensure_data`).
+  already holds scene files (:func:`sdca_models.training.datasets.ensure_data`).
 * ``curve-points OUT N`` — pick up to ``N`` snapshot checkpoints of ``OUT/train`` spread evenly over the
   training time (always including the last one) and print their paths.
 * ``average OUT N`` — write ``OUT/train/swa.pt``, the mean weights of the last ``N`` snapshots
@@ -66,7 +66,7 @@ def cmd_settings(args) -> int:
 
 
 def cmd_data(args) -> int:
-    from sdca_models.training.train import ensure_data
+    from sdca_models.training.datasets import ensure_data
 
     cfg = _config(args.config, args.set or [])
     made = ensure_data(cfg, progress=True)

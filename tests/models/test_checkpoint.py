@@ -22,7 +22,7 @@ from sdca_models.training.checkpoint import (
     set_rng_state,
 )
 from sdca_models.training.config import config_from_dict
-from sdca_models.training.train import Trainer
+from sdca_models.training.trainer import Trainer
 
 TIME_KEYS = {"time_s", "train_time_s", "epoch_time_s"}
 

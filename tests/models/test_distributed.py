@@ -19,7 +19,7 @@ from torch import nn
 
 from sdca_models.training.config import config_from_dict
 from sdca_models.training.distributed import DistEnv, EpochSampler, SyncBatchNorm2d, convert_sync_batchnorm
-from sdca_models.training.train import Trainer, build_model, seed_everything
+from sdca_models.training.trainer import Trainer, build_model, seed_everything
 
 
 def free_port() -> int:
@@ -189,7 +189,7 @@ WORKER = textwrap.dedent(
     import json, sys, torch
     from sdca_models.training.config import config_from_dict
     from sdca_models.training.distributed import destroy, init_distributed
-    from sdca_models.training.train import Trainer
+    from sdca_models.training.trainer import Trainer
 
     cfg = config_from_dict(json.loads(open(sys.argv[1]).read()))
     env = init_distributed("cpu")

@@ -119,7 +119,7 @@ class TestCLI:
     @pytest.fixture(scope="class")
     @classmethod
     def checkpoint(cls, data, tmp_path_factory) -> Path:
-        from sdca_models.training.train import Trainer
+        from sdca_models.training.trainer import Trainer
 
         out = tmp_path_factory.mktemp("run")
         cfg = config_from_dict(
@@ -205,7 +205,7 @@ class TestCLI:
 
     def test_teacher_forcing_changes_the_model_prediction(self, data, checkpoint):
         from sdca_models.data import CityUHKBEV, collate_sdca
-        from sdca_models.training.train import load_model
+        from sdca_models.training.loading import load_model
 
         model, _ = load_model(checkpoint)
         ds = CityUHKBEV(data, split="test")

@@ -24,7 +24,8 @@ from sdca_models.training.config import (
     load_config,
     parse_override,
 )
-from sdca_models.training.train import Trainer, build_model, plan_epoch, seed_everything
+from sdca_models.training.stages import plan_epoch
+from sdca_models.training.trainer import Trainer, build_model, seed_everything
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -273,11 +274,10 @@ class TestTinyRun:
             bev_w = 0.0 if r["stage"] == "pretrain" else w.bev
             total = bev_w * r["bev"] + w.head * r["head"] + w.feet * r["feet"] + w.pose * r["pose"]
             assert r["loss"] == pytest.approx(total, rel=1e-5)
-        # checkpoint.best_metric may name exactly the keys validation logs (config.VAL_KEYS is spelled out
-        # so that the config loads without torch): a renamed loss term or metric must fail here.
+        # checkpoint.best_metric may name exactly the keys validation logs (config.VAL_KEYS): a metric
+        # renamed in the trainer but not in the config must fail here.
         for r in epochs:
             assert {k[4:] for k in r if k.startswith("val/")} == set(VAL_KEYS)
-        assert VAL_KEYS[: len(LOSS_TERMS)] == LOSS_TERMS
         with (out / "steps.csv").open() as fh:
             assert len(list(csv.DictReader(fh))) == 15
         with (out / "epochs.csv").open() as fh:
@@ -325,7 +325,7 @@ class TestBudgetsAndErrors:
         assert load_checkpoint(tmp_path / "amp" / "last.pt")["scaler"] == {}
 
     def test_non_finite_loss_raises(self, tiny_data, tmp_path, monkeypatch):
-        import sdca_models.training.train as tr
+        import sdca_models.training.trainer as tr
 
         real = tr.bevnet_loss
 

@@ -43,6 +43,8 @@ from pathlib import Path
 from typing import Any
 
 from sdca_models.evaluation.protocol import EvalConfig
+from sdca_models.network.bevnet import BRANCHES
+from sdca_models.network.losses import LOSS_TERMS, LossWeights
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -50,12 +52,13 @@ else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 __all__ = [
+    "VAL_KEYS",
     "CheckpointConfig",
     "ConfigError",
     "DataConfig",
     "EvalConfig",
     "LogConfig",
-    "LossConfig",
+    "LossWeights",
     "ModelConfig",
     "OptimConfig",
     "RuntimeConfig",
@@ -70,24 +73,12 @@ __all__ = [
     "read_config_file",
 ]
 
-BRANCH_NAMES = ("head", "feet", "pose", "bev")
-#: Keys of the validation record (``val/KEY`` in the log) that ``checkpoint.best_metric`` may name.
-VAL_KEYS = (
-    "loss",
-    "bev",
-    "head",
-    "feet",
-    "pose",
-    "bev_mse",
-    "bev_count",
-    "head_mse",
-    "head_count",
-    "feet_mse",
-    "feet_count",
-    "pose_angle",
-    "pose_height",
-    "height_abs",
-    "pitch_abs_deg",
+#: Validation values besides the loss terms (:data:`~sdca_models.network.losses.LOSS_TERMS`): the mean
+#: absolute errors of the predicted camera height (m) and pitch (degrees).
+VAL_POSE_KEYS: tuple[str, ...] = ("height_abs", "pitch_abs_deg")
+#: The SDCA metrics of validation (:class:`sdca_geom.SDCAAccumulator`'s means; ``sdca_bev_mse`` is its
+#: unmagnified ``bev_mse``, apart from the loss's magnified ``bev_mse``).
+VAL_SDCA_KEYS: tuple[str, ...] = (
     "sdca_bev_mse",
     "chamfer",
     "chamfer_n",
@@ -96,6 +87,8 @@ VAL_KEYS = (
     "num_pred",
     "num_gt",
 )
+#: Keys of the validation record (``val/KEY`` in the log) that ``checkpoint.best_metric`` may name.
+VAL_KEYS: tuple[str, ...] = LOSS_TERMS + VAL_POSE_KEYS + VAL_SDCA_KEYS
 
 
 class ConfigError(ValueError):
@@ -154,20 +147,6 @@ class ModelConfig:
 
 
 @dataclass
-class LossConfig:
-    """:class:`sdca_models.network.losses.LossWeights` (paper §4.4 defaults)."""
-
-    magnification: float = 100.0
-    alpha: float = 1.25e-6
-    bev: float = 8.0
-    head: float = 1.0
-    feet: float = 1.0
-    pose: float = 1.0
-    angle: float = 2.0
-    height: float = 0.02
-
-
-@dataclass
 class OptimConfig:
     """AdamW with an exponential learning-rate decay per epoch (paper §5.1: lr 8e-4, factor 0.98).
 
@@ -201,15 +180,16 @@ class StageConfig:
         unfreeze_every: epochs between two unfreezing steps.
         teacher_forcing: warp with the ground-truth pose instead of the predicted one.
         restart_lr: restart the learning-rate schedule at this stage's first epoch.
-        loss: :class:`LossConfig` fields replaced for this stage (e.g. ``{bev = 0.0}`` while the BEV
-            branch is not trained; a zero BEV weight also stops gradients through the BEV branch).
+        loss: :class:`~sdca_models.network.losses.LossWeights` fields replaced for this stage (e.g.
+            ``{bev = 0.0}`` while the BEV branch is not trained; a zero BEV weight also stops gradients
+            through the BEV branch).
         track_best: compare this stage's validation scores for ``best.pt``; default (None): when the
             stage's BEV loss weight is positive.
     """
 
     name: str = "joint"
     epochs: int = 1
-    train: list[str] = field(default_factory=lambda: list(BRANCH_NAMES))
+    train: list[str] = field(default_factory=lambda: list(BRANCHES))
     unfreeze: list[list[str]] = field(default_factory=list)
     unfreeze_every: int = 1
     teacher_forcing: bool = False
@@ -300,7 +280,8 @@ class TrainConfig:
     Attributes:
         seed: seeds the model initialisation, the data order and flips, and dropout.
         out_dir: where checkpoints, logs and plots go.
-        data, model, loss, optim, checkpoint, log, eval, runtime: see their classes.
+        data, model, optim, checkpoint, log, eval, runtime: see their classes.
+        loss: the loss constants, :class:`~sdca_models.network.losses.LossWeights` itself (paper §4.4).
         stages: the staged recipe, run in order.
         synth: optional ``sdca synth`` settings (``preset`` plus :class:`SynthConfig` fields) used by
             ``sdca train`` to generate ``data.root`` when it holds no scene files.
@@ -311,7 +292,7 @@ class TrainConfig:
     out_dir: str = "runs/train"
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
     optim: OptimConfig = field(default_factory=OptimConfig)
     stages: list[StageConfig] = field(default_factory=_default_stages)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
@@ -404,13 +385,15 @@ def _build(cls: type, data: Mapping[str, Any], path: str = "") -> Any:
         where = f"{path}." if path else ""
         raise ConfigError(f"unknown key(s) {[where + k for k in unknown]}; {cls.__name__} has {names}")
     kwargs = {k: _coerce(v, hints[k], f"{path}.{k}" if path else k) for k, v in data.items()}
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:  # a dataclass's own checks (LossWeights.__post_init__)
+        raise ConfigError(f"{path or cls.__name__}: {exc}") from None
 
 
 def _check(cfg: TrainConfig) -> None:
     """Range checks that need more than a type (each names the field)."""
     from sdca_models.network.bevnet import PRESETS, bevnet_config
-    from sdca_models.network.losses import LossWeights
 
     def bad(path: str, msg: str) -> None:
         raise ConfigError(f"{path}: {msg}")
@@ -431,10 +414,6 @@ def _check(cfg: TrainConfig) -> None:
         bevnet_config(cfg.model.preset, **_arch_overrides(cfg.model.arch))
     except (TypeError, ValueError) as exc:
         bad("model.arch", str(exc))
-    try:
-        LossWeights(**dataclasses.asdict(cfg.loss))
-    except (TypeError, ValueError) as exc:
-        bad("loss", str(exc))
     o = cfg.optim
     if not o.lr > 0:
         bad("optim.lr", f"expected > 0, got {o.lr}")
@@ -446,7 +425,7 @@ def _check(cfg: TrainConfig) -> None:
         bad("optim.betas", f"expected two values in [0, 1), got {o.betas}")
     if not cfg.stages:
         bad("stages", "expected at least one stage")
-    loss_fields = {f.name for f in dataclasses.fields(LossConfig)}
+    loss_fields = {f.name for f in dataclasses.fields(LossWeights)}
     for i, s in enumerate(cfg.stages):
         p = f"stages.{i}"
         if s.epochs < 0:
@@ -454,15 +433,16 @@ def _check(cfg: TrainConfig) -> None:
         if s.unfreeze_every < 1:
             bad(f"{p}.unfreeze_every", f"expected >= 1, got {s.unfreeze_every}")
         for name in [*s.train, *(n for g in s.unfreeze for n in g)]:
-            if name not in BRANCH_NAMES:
-                bad(p, f"unknown branch {name!r}; expected names from {BRANCH_NAMES}")
+            if name not in BRANCHES:
+                bad(p, f"unknown branch {name!r}; expected names from {BRANCHES}")
         if not s.train and not s.unfreeze:
             bad(f"{p}.train", "a stage must train at least one branch")
         unknown = sorted(set(s.loss) - loss_fields)
         if unknown:
             bad(f"{p}.loss", f"unknown loss weight(s) {unknown}; expected names from {sorted(loss_fields)}")
+        s.loss = {k: _coerce(v, float, f"{p}.loss.{k}") for k, v in s.loss.items()}
         try:
-            LossWeights(**{**dataclasses.asdict(cfg.loss), **s.loss})
+            dataclasses.replace(cfg.loss, **s.loss)
         except (TypeError, ValueError) as exc:
             bad(f"{p}.loss", str(exc))
     if cfg.total_epochs < 1:

@@ -21,15 +21,14 @@ position in the epoch's data order (a pure function of seed and epoch, :class:`E
 running sums of the epoch's losses and the torch/numpy/python RNG states of every rank are restored, and
 the logs are cut back to the checkpoint.
 
-Logs in ``out_dir``: ``log.jsonl`` (one record per step and per epoch: every loss term, learning rate,
-times, validation losses and SDCA metrics), ``steps.csv``, ``epochs.csv``, ``loss_curves.png`` and
-``summary.json``. Design decisions are in ``docs/training.md``.
+Logs in ``out_dir`` (:class:`~sdca_models.training.runlog.RunLog`): ``log.jsonl`` (one record per step and
+per epoch: every loss term, learning rate, times, validation losses and SDCA metrics), ``steps.csv``,
+``epochs.csv``, ``loss_curves.png`` and ``summary.json``. Design decisions are in ``docs/training.md``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import math
 import os
@@ -38,17 +37,16 @@ import sys
 import time
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
-from sdca_models.network.bevnet import BEVNet, BEVNetConfig, build_bevnet
-from sdca_models.network.losses import LossWeights, bevnet_loss
+from sdca_models.network.bevnet import BEVNet, build_bevnet
+from sdca_models.network.losses import bevnet_loss
 from sdca_models.training import distributed as D
 from sdca_models.training.checkpoint import (
     FORMAT,
@@ -59,30 +57,20 @@ from sdca_models.training.checkpoint import (
     set_rng_state,
 )
 from sdca_models.training.config import (
+    VAL_POSE_KEYS,
+    VAL_SDCA_KEYS,
     ConfigError,
-    StageConfig,
     TrainConfig,
     _arch_overrides,
     config_diff,
-    config_from_dict,
     config_to_dict,
 )
+from sdca_models.training.datasets import build_datasets, ensure_data
+from sdca_models.training.runlog import RunLog
 from sdca_models.training.runtime import use_channels_last
+from sdca_models.training.stages import EpochPlan, plan_epoch
 
-__all__ = [
-    "EpochPlan",
-    "FlipDataset",
-    "InMemoryDataset",
-    "Trainer",
-    "build_datasets",
-    "build_model",
-    "config_of_checkpoint",
-    "ensure_data",
-    "load_model",
-    "plan_epoch",
-    "seed_everything",
-    "train",
-]
+__all__ = ["Trainer", "build_model", "seed_everything", "train"]
 
 
 #: Settings a resumed run may change without changing what it computes (budgets, display).
@@ -105,224 +93,6 @@ def build_model(cfg: TrainConfig) -> BEVNet:
         resnet_weights=m.resnet_weights or None,
         **_arch_overrides(m.arch),
     )
-
-
-# --------------------------------------------------------------------------------------------------
-# Data
-# --------------------------------------------------------------------------------------------------
-
-
-class FlipDataset(Dataset):
-    """Wraps a dataset of batch-contract items; an index ``(i, flip)`` mirrors item ``i`` when ``flip``.
-
-    The flip is :func:`sdca_models.data.hflip_item` (exact, about ``u = W/2``). Deciding it in the sampler
-    (:class:`sdca_models.training.distributed.EpochSampler`) instead of with a global RNG inside the dataset
-    makes the augmentation a function of (seed, epoch, index) only: the same in every worker process,
-    under DDP, and after a resume.
-    """
-
-    def __init__(self, base: Dataset) -> None:
-        self.base = base
-
-    def __len__(self) -> int:
-        return len(self.base)  # type: ignore[arg-type]
-
-    def __getitem__(self, key: int | tuple[int, bool]) -> dict[str, Tensor]:
-        from sdca_models.data import hflip_item
-
-        i, flip = key if isinstance(key, tuple) else (key, False)
-        item = self.base[i]
-        return hflip_item(item) if flip else item
-
-
-class InMemoryDataset(Dataset):
-    """Keeps every item of ``base`` after its first read (small data sets; ``data.cache_in_memory``)."""
-
-    def __init__(self, base: Dataset) -> None:
-        self.base = base
-        self._items: dict[int, dict[str, Tensor]] = {}
-
-    def __len__(self) -> int:
-        return len(self.base)  # type: ignore[arg-type]
-
-    def __getitem__(self, i: int) -> dict[str, Tensor]:
-        item = self._items.get(i)
-        if item is None:
-            item = self._items[i] = self.base[i]
-        return {k: v.clone() for k, v in item.items()}
-
-
-def build_datasets(cfg: TrainConfig) -> tuple[FlipDataset, Dataset]:
-    """``(train, val)`` datasets of ``cfg.data`` (un-flipped CityUHK-X-BEV items; the sampler flips)."""
-    from sdca_models.data import CityUHKBEV
-
-    d = cfg.data
-    split_file = d.split_file or None
-    train = CityUHKBEV(d.root, split=d.train_split, protocol=d.protocol, split_file=split_file, hflip=0.0)
-    val: Dataset = CityUHKBEV(
-        d.root, split=d.val_split, protocol=d.protocol, split_file=split_file, hflip=0.0
-    )
-    if d.val_max_images and d.val_max_images < len(val):
-        # Evenly spaced over the (scene-sorted) part, not its first images: those are the first scenes.
-        n, k = len(val), d.val_max_images
-        val = torch.utils.data.Subset(val, [i * n // k for i in range(k)])
-    if cfg.data.cache_in_memory:
-        train, val = InMemoryDataset(train), InMemoryDataset(val)
-    return FlipDataset(train), val
-
-
-def ensure_data(cfg: TrainConfig, env: D.DistEnv | None = None, progress: bool = True) -> bool:
-    """Generate ``data.root`` with ``cfg.synth`` (``sdca synth`` settings) when it holds no scene file.
-
-    Returns True when data was generated. Under DDP rank 0 generates and the others wait.
-    """
-    env = env or D.DistEnv()
-    root = Path(cfg.data.root)
-    if any(root.glob("scene_*.h5")) or not cfg.synth:
-        return False
-    made = False
-    if env.is_main:
-        from sdca_models.data.synthetic import SynthConfig, generate_dataset
-
-        opts = dict(cfg.synth)
-        preset = opts.pop("preset", "default")
-        workers = opts.pop("workers", None)
-        opts = {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
-        try:
-            scfg = SynthConfig.preset(preset, **opts)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"synth: {exc}") from None
-        generate_dataset(root, scfg, workers=workers, progress=progress)
-        made = True
-    D.barrier(env)
-    return made
-
-
-# --------------------------------------------------------------------------------------------------
-# The staged plan
-# --------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class EpochPlan:
-    """What epoch ``epoch`` (global, 0-based) does."""
-
-    epoch: int
-    stage_index: int
-    stage: StageConfig
-    epoch_in_stage: int
-    trainable: tuple[str, ...]
-    lr_epoch: int  #: epochs since the learning-rate schedule (re)started
-    weights: LossWeights
-    track_best: bool
-    last_of_stage: bool
-
-
-def plan_epoch(cfg: TrainConfig, epoch: int) -> EpochPlan:
-    """The stage, trainable branches, loss weights and learning-rate epoch of global ``epoch``."""
-    if not 0 <= epoch < cfg.total_epochs:
-        raise ValueError(f"epoch {epoch} outside the run's {cfg.total_epochs} epochs")
-    start, lr_start = 0, 0
-    for i, s in enumerate(cfg.stages):
-        if s.restart_lr and s.epochs > 0 and start <= epoch:
-            lr_start = start
-        if epoch < start + s.epochs:
-            e = epoch - start
-            trainable = list(s.train)
-            for g, group in enumerate(s.unfreeze):
-                if e >= (g + 1) * s.unfreeze_every:
-                    trainable += [n for n in group if n not in trainable]
-            weights = LossWeights(**{**dataclasses.asdict(cfg.loss), **s.loss})
-            if "bev" in trainable and weights.bev == 0:
-                raise ConfigError(
-                    f"stages.{i} ({s.name!r}) trains the BEV branch but its BEV loss weight is 0"
-                )
-            track = s.track_best if s.track_best is not None else weights.bev > 0
-            return EpochPlan(
-                epoch,
-                i,
-                s,
-                e,
-                tuple(n for n in ("head", "feet", "pose", "bev") if n in trainable),
-                epoch - lr_start,
-                weights,
-                bool(track),
-                e == s.epochs - 1,
-            )
-        start += s.epochs
-    raise AssertionError("unreachable")  # pragma: no cover
-
-
-# --------------------------------------------------------------------------------------------------
-# Logging
-# --------------------------------------------------------------------------------------------------
-
-
-class RunLog:
-    """``log.jsonl`` (appended, flushed per record) plus ``steps.csv`` / ``epochs.csv`` (rewritten)."""
-
-    def __init__(self, out_dir: Path, enabled: bool) -> None:
-        self.path = out_dir / "log.jsonl"
-        self.out_dir = out_dir
-        self.enabled = enabled
-        self.records: list[dict[str, Any]] = []
-
-    def restore(self, epoch: int, step: int) -> None:
-        """Keep the records of a resumed run up to its checkpoint (step records with ``step <= step``,
-        epoch records of the ``epoch`` completed epochs — their ``epoch`` field counts from 1) and
-        rewrite the file with them."""
-        if not self.enabled:
-            return
-        kept = []
-        if self.path.is_file():
-            for line in self.path.read_text().splitlines():
-                try:
-                    r = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a line torn by a crash
-                if (r.get("kind") == "step" and r.get("step", 0) <= step) or (
-                    r.get("kind") == "epoch" and r.get("epoch", 0) <= epoch
-                ):
-                    kept.append(r)
-        self.records = kept
-        tmp = self.path.with_name(".log.jsonl.tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
-        os.replace(tmp, self.path)
-
-    def start_fresh(self) -> None:
-        if self.enabled:
-            self.records = []
-            self.path.write_text("")
-
-    def append(self, record: dict[str, Any]) -> None:
-        if not self.enabled:
-            return
-        self.records.append(record)
-        with self.path.open("a") as fh:
-            fh.write(json.dumps(record) + "\n")
-            fh.flush()
-
-    def write_csv(self) -> None:
-        if not self.enabled:
-            return
-        import csv
-
-        for kind, name in (("step", "steps.csv"), ("epoch", "epochs.csv")):
-            rows = [r for r in self.records if r.get("kind") == kind]
-            cols: list[str] = []
-            for r in rows:
-                cols += [k for k in r if k not in cols]
-            tmp = self.out_dir / f".{name}.tmp"
-            with tmp.open("w", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=cols)
-                w.writeheader()
-                w.writerows(rows)
-            os.replace(tmp, self.out_dir / name)
-
-
-# --------------------------------------------------------------------------------------------------
-# Trainer
-# --------------------------------------------------------------------------------------------------
 
 
 def _batch_to(batch: Mapping[str, Tensor], device: torch.device, dtype: torch.dtype) -> dict[str, Tensor]:
@@ -583,7 +353,8 @@ class Trainer:
         mine = list(range(env.rank, n, env.world_size))
         sums: dict[str, float] = {}
         acc = SDCAAccumulator()
-        pose_err = {"height_abs": 0.0, "pitch_abs_deg": 0.0}
+        height_key, pitch_key = VAL_POSE_KEYS
+        pose_err = {height_key: 0.0, pitch_key: 0.0}
         bs = cfg.data.val_batch_size
         for start in range(0, len(mine), bs):
             items = [self.val_ds[i] for i in mine[start : start + bs]]
@@ -594,8 +365,8 @@ class Trainer:
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * b
             cam = camera_from_batch(batch).to(dtype=self.dtype)
-            pose_err["height_abs"] += float((out["height"] - cam.height).abs().sum())
-            pose_err["pitch_abs_deg"] += float((out["pitch"] - cam.pitch).abs().sum()) * 180 / math.pi
+            pose_err[height_key] += float((out["height"] - cam.height).abs().sum())
+            pose_err[pitch_key] += float((out["pitch"] - cam.pitch).abs().sum()) * 180 / math.pi
             acc.update(score_batch(density(out["bev_map"], plan.weights.magnification), batch, cfg.eval))
         parts = D.all_gather_objects((sums, pose_err, acc.rows(), len(mine)), env)
         total = sum(p[3] for p in parts)
@@ -613,7 +384,7 @@ class Trainer:
             m = full.compute()
             # "sdca_bev_mse": the protocol's unmagnified map MSE; "bev_mse" is the loss's magnified one.
             result["sdca_bev_mse"] = m["bev_mse"]
-            for k in ("chamfer", "chamfer_n", "risk_iou", "global_risk_mse", "num_pred", "num_gt"):
+            for k in VAL_SDCA_KEYS[1:]:
                 result[k] = m[k]
         return result
 
@@ -809,20 +580,3 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool | None = Non
         return Trainer(cfg, resume=resume, env=env, progress=progress).fit()
     finally:
         D.destroy()
-
-
-def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[BEVNet, dict[str, Any]]:
-    """The BEV-Net stored in a checkpoint (full or weights-only), in eval mode, and the checkpoint."""
-    ckpt = load_checkpoint(path, map_location="cpu")
-    try:
-        mcfg = BEVNetConfig.from_dict(dict(ckpt["model_config"]))
-        model = BEVNet(mcfg)
-        model.load_state_dict(ckpt["model"])
-    except (TypeError, ValueError, RuntimeError, KeyError) as exc:
-        raise CheckpointError(f"{path}: the stored model does not build or load: {exc}") from None
-    return model.to(device).eval(), ckpt
-
-
-def config_of_checkpoint(ckpt: Mapping[str, Any]) -> TrainConfig:
-    """The :class:`TrainConfig` stored in a checkpoint."""
-    return config_from_dict(ckpt["config"])

@@ -41,7 +41,7 @@ def _run(args: argparse.Namespace) -> int:
     from sdca_models.data import IMAGENET_MEAN, IMAGENET_STD
     from sdca_models.network.bevnet import density
     from sdca_models.training.checkpoint import CheckpointError
-    from sdca_models.training.train import load_model
+    from sdca_models.training.loading import load_model
 
     if (args.height is None) != (args.pitch is None):
         print(

@@ -97,7 +97,7 @@ def _run(args: argparse.Namespace) -> int:
     model = None
     if args.checkpoint:
         from sdca_models.training.checkpoint import CheckpointError
-        from sdca_models.training.train import load_model
+        from sdca_models.training.loading import load_model
 
         try:
             model, ckpt = load_model(args.checkpoint)

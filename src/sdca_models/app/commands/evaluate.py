@@ -29,7 +29,7 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     model, ckpt, magnification = None, None, 100.0
     if needs_model:
-        from sdca_models.training.train import load_model
+        from sdca_models.training.loading import load_model
 
         try:
             model, ckpt = load_model(args.checkpoint, device=args.device)

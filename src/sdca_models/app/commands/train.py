@@ -36,7 +36,7 @@ def _run(args: argparse.Namespace) -> int:
 
         print(json.dumps(config_to_dict(cfg), indent=2))
         return 0
-    from sdca_models.training.train import train
+    from sdca_models.training.trainer import train
 
     try:
         summary = train(cfg, resume=args.resume, progress=False if args.quiet else None)
