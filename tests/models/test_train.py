@@ -360,3 +360,29 @@ class TestBudgetsAndErrors:
         assert "optim.lr: expected > 0" in capsys.readouterr().err
         assert cli_main(["train", str(cfg), "--resume", "--out", str(tmp_path / "nothing")]) == 2
         assert "no such checkpoint" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------
+# The room's public names
+# --------------------------------------------------------------------------------------------------
+
+
+def test_every_public_name_of_the_training_room_is_used():
+    """A name in a training module's ``__all__`` is used somewhere in src/, tests/ or benchmarks/ besides
+    its definition and its ``__all__`` entry: dead code fails here. (Name no such function in this file:
+    the mention would count as a use.)"""
+    import importlib
+    import pkgutil
+    import re
+
+    import sdca_models.training as room
+
+    texts = [p.read_text() for d in ("src", "tests", "benchmarks") for p in (REPO / d).rglob("*.py")]
+    unused = []
+    for info in pkgutil.iter_modules(room.__path__):
+        module = importlib.import_module(f"sdca_models.training.{info.name}")
+        for name in getattr(module, "__all__", ()):
+            word = re.compile(rf"\b{re.escape(name)}\b")
+            if sum(len(word.findall(t)) for t in texts) <= 2:  # the definition and the __all__ entry
+                unused.append(f"{info.name}.{name}")
+    assert unused == []

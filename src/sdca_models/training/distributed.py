@@ -50,7 +50,6 @@ __all__ = [
     "all_reduce_mean",
     "any_rank",
     "barrier",
-    "broadcast_object",
     "convert_sync_batchnorm",
     "destroy",
     "init_distributed",
@@ -148,14 +147,6 @@ def all_gather_objects(obj: object, env: DistEnv) -> list[object]:
     out: list[object] = [None] * env.world_size
     dist.all_gather_object(out, obj)
     return out
-
-
-def broadcast_object(obj: object, env: DistEnv, src: int = 0) -> object:
-    if not env.distributed:
-        return obj
-    box = [obj]
-    dist.broadcast_object_list(box, src=src)
-    return box[0]
 
 
 # --------------------------------------------------------------------------------------------------

@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
 from typing import Any
 
 import torch
 
 from sdca_models.network.bevnet import BEVNet, BEVNetConfig
-from sdca_models.network.losses import MAGNIFICATION
 from sdca_models.training.checkpoint import CheckpointError, load_checkpoint
-from sdca_models.training.config import TrainConfig, config_from_dict
 
-__all__ = ["checkpoint_magnification", "config_of_checkpoint", "load_model"]
+__all__ = ["load_model"]
 
 
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[BEVNet, dict[str, Any]]:
@@ -26,14 +23,3 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
     except (TypeError, ValueError, RuntimeError, KeyError) as exc:
         raise CheckpointError(f"{path}: the stored model does not build or load: {exc}") from None
     return model.to(device).eval(), ckpt
-
-
-def checkpoint_magnification(ckpt: Mapping[str, Any]) -> float:
-    """The heatmap magnification ``m`` (paper §4.4) the checkpoint's model was trained with: its config's
-    ``loss.magnification``, or :data:`~sdca_models.network.losses.MAGNIFICATION` when it stores none."""
-    return float(ckpt.get("config", {}).get("loss", {}).get("magnification", MAGNIFICATION))
-
-
-def config_of_checkpoint(ckpt: Mapping[str, Any]) -> TrainConfig:
-    """The :class:`TrainConfig` stored in a checkpoint."""
-    return config_from_dict(ckpt["config"])
