@@ -91,7 +91,7 @@ def stages(preset: str) -> dict:
     jobs = {
         "image (whole)": "S.render_image(cfg, scene, 1)",
         "background": "S.render_background(cam, P, scene, cfg)",
-        "people (draw)": "S._draw_people(bg['image'].copy(), P, im.people, scene, cfg)",
+        "people (draw)": "S.draw_people(bg['image'].copy(), P, im.people, scene, cfg)",
         "maps + roi (per image)": "S.scene_arrays(images, cfg)",
         "write gzip (per image)": "write_scene(tmp / 'a.h5', arrays, compression='gzip')",
         "write lzf (per image)": "write_scene(tmp / 'b.h5', arrays, compression='lzf')",

@@ -8,6 +8,7 @@ direct counting.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import h5py
 import numpy as np
@@ -19,6 +20,8 @@ from hypothesis import strategies as st
 import sdca_geom as g
 from sdca_models.data import synthetic as S
 from sdca_models.data.h5io import REQUIRED_KEYS, SceneFormatError, open_scene, validate_scene, write_scene
+from sdca_models.data.synthetic.bodies import pixel_boxes, raster_ellipse
+from sdca_models.data.synthetic.camera import project as project_with
 from tests.geom.reference import backproject_to_plane, project
 
 SMALL = S.SynthConfig.preset("small", num_scenes=3, images_per_scene=3, seed=7)
@@ -50,7 +53,7 @@ class TestProjectionMatrix:
         P = S.projection_matrix(cam)[0]
         rng = np.random.default_rng(0)
         X = np.column_stack([rng.uniform(3, 40, 50), rng.uniform(-10, 10, 50), rng.uniform(0, 2, 50)])
-        uv, depth = S._project(P, X)
+        uv, depth = project_with(P, X)
         ref_uv, ref_depth = project(X, h, pitch, *_cam(h, pitch, cfg.image_size))
         np.testing.assert_allclose(uv, ref_uv, rtol=1e-9, atol=1e-7)
         np.testing.assert_allclose(depth, ref_depth, rtol=1e-9, atol=1e-9)
@@ -113,9 +116,9 @@ class TestEllipsoidConics:
             axes = rng.uniform(0.1, 0.5, 3)
             yaw = rng.uniform(0, 6.28)
             C, _, q_m, bbox, _ = S.ellipsoid_conics(P, c[None], axes[None], np.array([yaw]))
-            box = S._pixel_boxes(bbox, *size)[0]
+            box = pixel_boxes(bbox, *size)[0]
             raster = np.zeros(size, bool)
-            r = S._raster_ellipse(C[0], q_m[0], box)
+            r = raster_ellipse(C[0], q_m[0], box)
             if r is not None:
                 v0, u0, mask, _ = r
                 raster[v0 : v0 + mask.shape[0], u0 : u0 + mask.shape[1]] = mask
@@ -273,9 +276,7 @@ class TestOcclusion:
     def test_person_behind_another_has_hidden_feet(self):
         """Low camera, a person right behind another: the far one's feet are hidden, the near one's not."""
         cfg = S.SynthConfig.preset("small", image_size=(192, 256))
-        scene = S.sample_scene(cfg, 0)
-        scene["objects"] = S._scene_objects(np.random.default_rng(0), 1.0, 1.0, 0.0)
-        scene["objects"] = {k: v[:0] for k, v in scene["objects"].items()}
+        scene = replace(S.sample_scene(cfg, 0), objects=S.SceneObjects.none())
         h, th = 2.5, math.radians(12)
         people = S.People(
             xy=np.array([[8.0, 0.0], [9.0, 0.05], [8.0, 2.5]]),
@@ -296,6 +297,91 @@ class TestOcclusion:
             [a["feet_visible"][i, :k] for a in scene_arrays for i, k in enumerate(a["num_annotations"])]
         )
         assert vis.dtype == np.uint8 and 0.3 < vis.mean() <= 1.0
+
+
+# ------------------------------------------------------------------------------------------------
+# The files are the same as before the generator was split into modules.
+# ------------------------------------------------------------------------------------------------
+
+#: A tiny data set: 3 scenes (two with buildings, one open place; 1–6 scene objects) of 2 images.
+FROZEN = S.SynthConfig.preset("small", image_size=(48, 64), num_scenes=3, images_per_scene=2, seed=5)
+#: SHA-256 of every array (name, dtype, shape, bytes) and attribute of the scene files of FROZEN, then of
+#: splits.json. Written by the single-file generator (``src/sdca_models/data/synthetic.py`` of commit
+#: 95a5bc3, before the split into ``synthetic/``), not by the code under test: that old code is the
+#: independent reference. Measured equal on a Xeon with numpy dispatching AVX-512 and with numpy/ATen
+#: limited to AVX2 (``NPY_DISABLE_CPU_FEATURES``, ``ATEN_CPU_CAPABILITY=avx2``); numpy without AVX2/FMA
+#: (SSE only) rounds 4 of the 18,432 image bytes differently, hence the skip below. numpy 2.4.6, torch 2.13.
+FROZEN_SHA256 = "5844e1fb197d546831c5a8e53d08b546c0684bc1688812307aebc016ab599320"
+#: Per-key sums over the three files, from the same old code (for machines where bytes may differ).
+FROZEN_SUMS = {
+    "bev_center": 75.49998569488525,
+    "bev_coord": 7521.691144585609,
+    "bev_map": 122.00000002238812,
+    "bev_scale": 1.6986160576343536,
+    "camera_angle": 4.3882341384887695,
+    "camera_fu": 348.5259017944336,
+    "camera_fv": 351.10828399658203,
+    "camera_height": 63.57817220687866,
+    "feet_annotation": 8166.199067831039,
+    "feet_map": 142.99999993316305,
+    "feet_visible": 134.0,
+    "head_annotation": 7553.914324760437,
+    "head_height": 220.2598798274994,
+    "head_map": 143.0000000035143,
+    "image": 7383010.0,
+    "num_annotations": 143.0,
+    "roi_mask": 16573.0,
+    "world_coord": 2244.1796756498516,
+}
+
+
+def _numpy_has_avx2_fma() -> bool:
+    import platform
+
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as feats
+    except ImportError:  # numpy < 2
+        from numpy.core._multiarray_umath import __cpu_features__ as feats
+    x86 = platform.machine().lower() in ("x86_64", "amd64")
+    return x86 and bool(feats.get("X86_V3", feats.get("AVX2") and feats.get("FMA3")))
+
+
+@pytest.fixture(scope="module")
+def frozen_root(tmp_path_factory):
+    out = tmp_path_factory.mktemp("frozen")
+    S.generate_dataset(out, FROZEN, workers=1, progress=False)
+    return out
+
+
+class TestSameFilesAsTheSingleFileGenerator:
+    def test_arrays_hash_to_the_recorded_digest(self, frozen_root):
+        import hashlib
+
+        h = hashlib.sha256()
+        for p in sorted(frozen_root.glob("scene_*.h5")):
+            with h5py.File(p, "r") as f:
+                for k in sorted(f):
+                    a = f[k][()]
+                    h.update(f"{p.name}/{k}/{a.dtype.str}/{a.shape}".encode())
+                    h.update(np.ascontiguousarray(a).tobytes())
+                for k in sorted(f.attrs):
+                    h.update(f"{k}={f.attrs[k]}".encode())
+        h.update((frozen_root / "splits.json").read_bytes())
+        if h.hexdigest() != FROZEN_SHA256 and not _numpy_has_avx2_fma():
+            pytest.skip("digest recorded with numpy's AVX2/FMA kernels; this CPU rounds pixels otherwise")
+        assert h.hexdigest() == FROZEN_SHA256
+
+    def test_array_sums_match_the_recorded_ones(self, frozen_root):
+        sums = dict.fromkeys(FROZEN_SUMS, 0.0)
+        for p in sorted(frozen_root.glob("scene_*.h5")):
+            with h5py.File(p, "r") as f:
+                assert sorted(f) == sorted(FROZEN_SUMS)
+                for k in f:
+                    sums[k] += float(np.asarray(f[k][()], dtype=np.float64).sum())
+        for k, want in FROZEN_SUMS.items():
+            # The image may differ by a rounding of a few pixels on another CPU; the rest to float32 error.
+            tol = 0.001 * 3 * 2 * 3 * 48 * 64 if k == "image" else 1e-6 * max(1.0, abs(want))
+            assert abs(sums[k] - want) <= tol, (k, sums[k], want)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,0 +1,99 @@
+"""The generator's configuration: :class:`SynthConfig`, the named :data:`PRESETS` and CLI overrides."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import sdca_geom as g
+
+__all__ = ["PRESETS", "SynthConfig", "with_overrides"]
+
+#: Named configurations: ``default`` is CityUHK-X-BEV's 384×512; ``small`` is for fast CPU runs.
+PRESETS: dict[str, dict[str, object]] = {
+    "default": {"image_size": (384, 512), "num_scenes": 20, "images_per_scene": 50},
+    "small": {"image_size": (96, 128), "num_scenes": 8, "images_per_scene": 12},
+}
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Parameters of the generator. Use :meth:`preset` for the named sizes.
+
+    Attributes:
+        image_size: ``(H, W)`` of the images; intrinsics follow from ``fov_deg`` at that size.
+        bev_size: ``(H_B, W_B)``; ``None`` = the image size (the data set's choice).
+        num_scenes, images_per_scene: data set size.
+        people_range: ``(min, max)`` people per image (CityUHK-X: 1 to 121).
+        pitch_range_deg, height_range: base camera poses (CityUHK-X: 10°–65°, 2.2–16 m).
+        pose_jitter_deg, height_jitter: per-image variation of a scene's pose (± uniform; height relative).
+        min_bev_width_m: poses whose BEV map spans fewer metres across are redrawn (a 2.2 m camera pitched
+            65° sees one paving slab: no crowd scene).
+        sigma: Gaussian σ of the maps in pixels (paper: 5).
+        in_bev_fraction: share of group centres drawn inside the BEV region (the rest anywhere visible).
+        child_fraction: share of children (1.1–1.45 m; adults N(1.70, 0.075) m clipped to 1.5–1.95 m).
+        group_size_probs: probabilities of group sizes 1..6.
+        close_share: share of in-group spacings drawn below 1.5 m (0.55–1.5 m; the others 1.5–2.6 m).
+        min_spacing: smallest centre distance of two people, metres (bodies do not interpenetrate).
+        visible_threshold: feet are visible when at least this share of the drawn shoe pixels stays
+            unoccluded.
+        seed: master seed.
+        compression: HDF5 compression of the scene files (``"gzip"``, ``"lzf"`` or None).
+    """
+
+    image_size: tuple[int, int] = (384, 512)
+    bev_size: tuple[int, int] | None = None
+    num_scenes: int = 20
+    images_per_scene: int = 50
+    people_range: tuple[int, int] = (1, 120)
+    pitch_range_deg: tuple[float, float] = (10.0, 65.0)
+    height_range: tuple[float, float] = (2.2, 16.0)
+    fov_deg: tuple[float, float] = g.CITYUHK_FOV_DEG
+    pose_jitter_deg: float = 1.5
+    height_jitter: float = 0.04
+    min_bev_width_m: float = 6.0
+    sigma: float = 5.0
+    in_bev_fraction: float = 0.85
+    child_fraction: float = 0.12
+    group_size_probs: tuple[float, ...] = (0.6, 0.2, 0.1, 0.05, 0.03, 0.02)
+    close_share: float = 0.5
+    min_spacing: float = 0.5
+    visible_threshold: float = 0.75
+    seed: int = 0
+    compression: str | None = "gzip"
+    extra: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        H, W = self.image_size
+        if not (isinstance(H, int) and isinstance(W, int) and H >= 16 and W >= 16):
+            raise ValueError(f"image_size must be two integers >= 16, got {self.image_size!r}")
+        lo, hi = self.people_range
+        if not (1 <= lo <= hi):
+            raise ValueError(f"people_range must satisfy 1 <= min <= max, got {self.people_range!r}")
+        p0, p1 = self.pitch_range_deg
+        if not (0.1 <= p0 <= p1 <= 89.0):
+            raise ValueError(f"pitch_range_deg must lie in [0.1, 89] degrees, got {self.pitch_range_deg!r}")
+        h0, h1 = self.height_range
+        if not (2.0 < h0 <= h1):
+            raise ValueError(
+                f"height_range must be above the tallest person (2 m), got {self.height_range!r}"
+            )
+        if self.num_scenes < 1 or self.images_per_scene < 1:
+            raise ValueError("num_scenes and images_per_scene must be >= 1")
+        if len(self.group_size_probs) != 6 or abs(sum(self.group_size_probs) - 1) > 1e-6:
+            raise ValueError("group_size_probs must be 6 probabilities (sizes 1..6) summing to 1")
+
+    @property
+    def bev(self) -> tuple[int, int]:
+        return tuple(self.bev_size or self.image_size)
+
+    @staticmethod
+    def preset(name: str = "default", **overrides) -> SynthConfig:
+        """A named preset (``"default"`` 384×512 or ``"small"`` 96×128) with overrides."""
+        if name not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {name!r}")
+        return SynthConfig(**{**PRESETS[name], **overrides})
+
+
+def with_overrides(cfg: SynthConfig, **kw) -> SynthConfig:
+    """``dataclasses.replace`` that ignores ``None`` values (CLI options left out)."""
+    return replace(cfg, **{k: v for k, v in kw.items() if v is not None})
