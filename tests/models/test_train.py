@@ -147,6 +147,8 @@ class TestConfig:
             ('runtime.amp="fp8"', r"runtime\.amp"),
             ('checkpoint.best_metric="accuracy"', r"checkpoint\.best_metric"),
             ("optim.lr", r"expected KEY=VALUE"),
+            ('out_dir=""', r"out_dir: expected a folder, got an empty string"),  # not the current folder
+            ('data.root=" "', r"data\.root: expected a folder, got an empty string"),
         ],
     )
     def test_bad_settings_name_the_field(self, override, message):

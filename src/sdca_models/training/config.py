@@ -279,7 +279,8 @@ class TrainConfig:
 
     Attributes:
         seed: seeds the model initialisation, the data order and flips, and dropout.
-        out_dir: where checkpoints, logs and plots go.
+        out_dir: where checkpoints, logs and plots go (not empty: a run never writes into the current
+            folder unasked; ``"."`` asks).
         data, model, optim, checkpoint, log, eval, runtime: see their classes.
         loss: the loss constants, :class:`~sdca_models.network.losses.LossWeights` itself (paper §4.4).
         stages: the staged recipe, run in order.
@@ -398,6 +399,9 @@ def _check(cfg: TrainConfig) -> None:
     def bad(path: str, msg: str) -> None:
         raise ConfigError(f"{path}: {msg}")
 
+    for key, value in (("out_dir", cfg.out_dir), ("data.root", cfg.data.root)):
+        if not value.strip():
+            bad(key, "expected a folder, got an empty string (write '.' for the current folder)")
     d = cfg.data
     if d.protocol not in ("mixed", "scene"):
         bad("data.protocol", f"expected 'mixed' or 'scene', got {d.protocol!r}")
