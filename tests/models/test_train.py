@@ -155,6 +155,29 @@ class TestConfig:
         with pytest.raises(ConfigError, match=message):
             load_config(None, [override])
 
+    @pytest.mark.parametrize(
+        ("override", "message"),
+        [
+            ("synth.num_scene=3", r"unknown key\(s\) \['synth\.num_scene'\]"),  # a typo, named at load
+            ('synth.sigma="wide"', r"synth\.sigma: expected a number"),
+            ("synth.image_size=[64]", r"synth\.image_size: expected 2 values"),
+            ("synth.image_size=[8, 8]", r"synth: image_size must be two integers >= 16"),
+            ('synth.preset="huge"', r"synth: preset must be one of"),
+            ("synth.workers=0", r"synth\.workers: expected >= 1"),
+        ],
+    )
+    def test_synth_table_is_checked_like_every_table(self, override, message):
+        with pytest.raises(ConfigError, match=message):
+            load_config(None, [override])
+
+    def test_synth_table_gives_the_generator_settings(self):
+        from sdca_models.training.config import synth_settings
+
+        cfg = load_config(None, ['synth.preset="small"', "synth.image_size=[64, 96]", "synth.workers=1"])
+        scfg, workers = synth_settings(cfg.synth)
+        # The small preset's scene counts (8 x 12, data.md) with the image size replaced.
+        assert (scfg.image_size, scfg.num_scenes, scfg.images_per_scene, workers) == ((64, 96), 8, 12, 1)
+
     def test_missing_file(self, tmp_path):
         with pytest.raises(ConfigError, match="no such config file"):
             load_config(tmp_path / "none.toml")

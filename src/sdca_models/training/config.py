@@ -71,6 +71,7 @@ __all__ = [
     "load_config",
     "parse_override",
     "read_config_file",
+    "synth_settings",
 ]
 
 #: Validation values besides the loss terms (:data:`~sdca_models.network.losses.LOSS_TERMS`): the mean
@@ -284,8 +285,10 @@ class TrainConfig:
         data, model, optim, checkpoint, log, eval, runtime: see their classes.
         loss: the loss constants, :class:`~sdca_models.network.losses.LossWeights` itself (paper §4.4).
         stages: the staged recipe, run in order.
-        synth: optional ``sdca synth`` settings (``preset`` plus :class:`SynthConfig` fields) used by
-            ``sdca train`` to generate ``data.root`` when it holds no scene files.
+        synth: optional ``sdca synth`` settings used by ``sdca train`` to generate ``data.root`` when it
+            holds no scene files: ``preset`` (``"default"`` or ``"small"``), ``workers`` and any
+            :class:`sdca_models.data.synthetic.SynthConfig` field, checked as strictly as every other
+            table (:func:`synth_settings`).
         notes: free-form table (e.g. the acceptance run's budgets); not read by the trainer.
     """
 
@@ -473,6 +476,37 @@ def _check(cfg: TrainConfig) -> None:
         bad("runtime.device", f"expected 'auto', 'cpu', 'cuda' or 'cuda:N', got {r.device!r}")
     if r.num_threads < 0 or r.max_minutes < 0 or r.max_steps < 0:
         bad("runtime", "num_threads, max_minutes and max_steps must be >= 0")
+    if cfg.synth:
+        synth_settings(cfg.synth)
+
+
+def synth_settings(section: Mapping[str, Any]) -> tuple[Any, int | None]:
+    """The :class:`sdca_models.data.synthetic.SynthConfig` and worker count of a ``[synth]`` table.
+
+    The table holds ``preset`` (default ``"default"``), ``workers`` (processes; default: the
+    generator's) and any ``SynthConfig`` field, which replaces the preset's value. Checked like every
+    other table: an unknown key, a value of the wrong type or out of range raises :class:`ConfigError`
+    naming ``synth.KEY``.
+    """
+    from sdca_models.data.synthetic import SynthConfig
+
+    hints = typing.get_type_hints(SynthConfig)
+    fields = [f.name for f in dataclasses.fields(SynthConfig) if f.init and f.name != "extra"]
+    names = ["preset", "workers", *fields]
+    unknown = sorted(set(section) - set(names))
+    if unknown:
+        raise ConfigError(f"unknown key(s) {['synth.' + k for k in unknown]}; [synth] takes {names}")
+    preset = _coerce(section.get("preset", "default"), str, "synth.preset")
+    workers = section.get("workers")
+    if workers is not None:
+        workers = _coerce(workers, int, "synth.workers")
+        if workers < 1:
+            raise ConfigError(f"synth.workers: expected >= 1, got {workers}")
+    opts = {k: _coerce(v, hints[k], f"synth.{k}") for k, v in section.items() if k in fields}
+    try:
+        return SynthConfig.preset(preset, **opts), workers
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"synth: {exc}") from None
 
 
 def _arch_overrides(arch: Mapping[str, Any]) -> dict[str, Any]:

@@ -10,7 +10,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from sdca_models.training import distributed as D
-from sdca_models.training.config import ConfigError, TrainConfig
+from sdca_models.training.config import TrainConfig, synth_settings
 
 __all__ = [
     "FlipDataset",
@@ -80,7 +80,8 @@ def build_datasets(cfg: TrainConfig) -> tuple[FlipDataset, Dataset]:
 
 
 def ensure_data(cfg: TrainConfig, env: D.DistEnv | None = None, progress: bool = True) -> bool:
-    """Generate ``data.root`` with ``cfg.synth`` (``sdca synth`` settings) when it holds no scene file.
+    """Generate ``data.root`` from the config's ``[synth]`` table
+    (:func:`~sdca_models.training.config.synth_settings`) when it holds no scene file.
 
     Returns True when data was generated. Under DDP rank 0 generates and the others wait.
     """
@@ -90,16 +91,9 @@ def ensure_data(cfg: TrainConfig, env: D.DistEnv | None = None, progress: bool =
         return False
     made = False
     if env.is_main:
-        from sdca_models.data.synthetic import SynthConfig, generate_dataset
+        from sdca_models.data.synthetic import generate_dataset
 
-        opts = dict(cfg.synth)
-        preset = opts.pop("preset", "default")
-        workers = opts.pop("workers", None)
-        opts = {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
-        try:
-            scfg = SynthConfig.preset(preset, **opts)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"synth: {exc}") from None
+        scfg, workers = synth_settings(cfg.synth)
         generate_dataset(root, scfg, workers=workers, progress=progress)
         made = True
     D.barrier(env)
