@@ -26,7 +26,7 @@ from sdca_models.data import (
     write_splits,
 )
 from sdca_models.data import synthetic as S
-from sdca_models.data.cityuhk import _resample_matrix
+from sdca_models.data.cityuhk.build import _resample_matrix
 from sdca_models.data.h5io import write_scene
 from tests.geom.reference import backproject_to_plane, project
 

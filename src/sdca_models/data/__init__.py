@@ -1,7 +1,17 @@
 """Data: the CityUHK-X-BEV format (real and synthetic), its Dataset, batches and the synthetic generator.
 
-The batch contract (keys, shapes, meanings) is in ``docs/data.md``; :func:`collate_sdca` builds batches
-and :func:`camera_from_batch` their :class:`sdca_geom.GroundCamera`.
+What lives here (each module one job; details in ``docs/data.md``):
+
+* ``h5io``: the scene-file schema, atomic writes and validation (:class:`SceneFormatError`);
+  ``roi``: the ``roi_mask`` key.
+* ``cityuhk/``: the Dataset (``dataset``), items and batches (``items``: flips, :func:`collate_sdca`,
+  :func:`camera_from_batch`), ``splits.json`` (``splits``), the annotation CSVs (``annotations``) and the
+  builder from the original files (``build``).
+* ``synthetic/``: the synthetic crowd-scene generator (:class:`SynthConfig`, :func:`generate_dataset`).
+
+This room imports only :mod:`sdca_geom` (and numpy, torch, h5py); the rooms above it import it through
+this package or :mod:`sdca_models.data.synthetic`. The batch contract (keys, shapes, meanings) is in
+``docs/data.md``.
 """
 
 from sdca_models.data.cityuhk import (

@@ -1,7 +1,7 @@
 """A scene's images assembled into the CityUHK-X-BEV arrays: padded annotations, the maps, ROI, cameras.
 
 The maps are rendered with :mod:`sdca_geom` (``render_heatmap`` in the image, ``render_bev_map`` in the
-BEV, σ = ``cfg.sigma``); the ROI with :func:`sdca_models.data.cityuhk.roi_mask`.
+BEV, σ = ``cfg.sigma``); the ROI with :func:`sdca_models.data.roi.roi_mask`.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import torch
 
 import sdca_geom as g
 from sdca_geom.heatmaps import render_bev_map
-from sdca_models.data.cityuhk import roi_mask
+from sdca_models.data.roi import roi_mask
 from sdca_models.data.synthetic.config import SynthConfig
 from sdca_models.data.synthetic.render import SynthImage, render_image
 from sdca_models.data.synthetic.scene import sample_scene

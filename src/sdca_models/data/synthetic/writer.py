@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from sdca_models.data.cityuhk import make_splits, write_splits
+from sdca_models.data.cityuhk.splits import make_splits, write_splits
 from sdca_models.data.h5io import write_scene
 from sdca_models.data.synthetic.arrays import generate_scene, scene_stats
 from sdca_models.data.synthetic.config import SynthConfig
