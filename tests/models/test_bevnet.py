@@ -69,29 +69,47 @@ def tiny() -> BEVNet:
 
 
 @pytest.fixture
-def warp_spy(monkeypatch):
-    """Record every call of sdca_geom.bev_warp made by the model (and pass it through)."""
+def warp_spy():
+    """Record every BEV-Transform the model applies (sdca_geom's BEVTransform / GroupBEVTransform
+    modules, its own or made for a call): planes, BEV size, feature shape and the camera's fields."""
     calls = []
-    real = sdca_geom.bev_warp
 
-    def spy(features, height, pitch, fu, fv, uc=None, vc=None, plane_heights=(0.0,), bev_size=None):
-        calls.append(
-            {
-                "shape": tuple(features.shape),
-                "height": height,
-                "pitch": pitch,
-                "fu": fu,
-                "fv": fv,
-                "uc": uc,
-                "vc": vc,
-                "planes": tuple(plane_heights),
-                "bev_size": bev_size,
-            }
-        )
-        return real(features, height, pitch, fu, fv, uc, vc, plane_heights=plane_heights, bev_size=bev_size)
+    def hook(module, args, output):
+        if isinstance(module, sdca_geom.GroupBEVTransform | sdca_geom.BEVTransform):
+            features, cam = args
+            planes = getattr(module, "plane_heights", None) or (module.plane_height,)
+            size = module.bev_size or tuple(features.shape[-2:])
+            fields = dict(zip(("height", "pitch", "fu", "fv", "uc", "vc"), cam.as_tuple(), strict=True))
+            calls.append({"shape": tuple(features.shape), "planes": planes, "bev_size": size, **fields})
 
-    monkeypatch.setattr(sdca_geom, "bev_warp", spy)
-    return calls
+    handle = torch.nn.modules.module.register_module_forward_hook(hook)
+    yield calls
+    handle.remove()
+
+
+def reference_bev_map(net, image, camera, teacher, bev_size):
+    """BEV-Net's BEV map computed by hand from its submodules: pose, IV encoders, ``sdca_geom.bev_warp``
+    with the stride-8 intrinsics written out (CityUHK-X FoV 57.7° x 44.6° without a camera), the
+    attention over the paper's planes 1.1 ... 1.8 m (or the single plane), the BEV decoder."""
+    Hi, Wi = image.shape[-2:]
+    height, pitch = net.pose(image)
+    if camera is None:
+        fu = Wi / (2.0 * math.tan(math.radians(57.7) / 2.0))
+        fv = Hi / (2.0 * math.tan(math.radians(44.6) / 2.0))
+        intr = [height.new_full(height.shape, v / 8) for v in (fu, fv, Wi / 2.0, Hi / 2.0)]
+    else:
+        intr = [t / 8 for t in (camera.fu, camera.fv, camera.uc, camera.vc)]
+    h, p = (camera.height, camera.pitch) if teacher else (height, pitch)
+    size = (bev_size[0] // 8, bev_size[1] // 8)
+    parts = []
+    if net.head is not None:
+        planes = (1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8) if net.config.group_transform else (1.75,)
+        warped = sdca_geom.bev_warp(net.head(image)[0], h, p, *intr, plane_heights=planes, bev_size=size)
+        parts.append(net.attention(warped)[0] if len(planes) > 1 else warped[:, 0])
+    if net.feet is not None:
+        feet = net.feet(image)[0]
+        parts.append(sdca_geom.bev_warp(feet, h, p, *intr, plane_heights=(0.0,), bev_size=size)[:, 0])
+    return net.bev_decoder(torch.cat(parts, dim=1))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -235,7 +253,7 @@ class TestBEVTransform:
             assert c["shape"][-2:] == (H // 8, W // 8) and c["bev_size"] == (H // 8, W // 8)
             for k in ("fu", "fv", "uc", "vc"):  # intrinsics of the stride-8 map (paper §4.2)
                 torch.testing.assert_close(c[k], getattr(cam, k) / 8)
-            assert c["height"] is out["height"] and c["pitch"] is out["pitch"]  # predicted pose
+            assert torch.equal(c["height"], out["height"]) and torch.equal(c["pitch"], out["pitch"])
 
     def test_teacher_forcing(self, tiny, warp_spy):
         cam = make_camera(2)
@@ -258,6 +276,45 @@ class TestBEVTransform:
         fv = H / (2 * math.tan(math.radians(44.6) / 2))
         for k, v in {"fu": fu, "fv": fv, "uc": W / 2, "vc": H / 2}.items():
             assert abs(c[k].item() - v / 8) < 1e-4, k
+
+    def test_uses_sdca_geoms_transforms_and_planes(self, tiny):
+        # One definition of the head planes (sdca_geom's, the paper's 1.1 ... 1.8 m of §4.3) and the
+        # package's own transform modules; they add no parameter or buffer to the state dict.
+        assert DEFAULT_HEAD_PLANES is sdca_geom.HEAD_PLANE_HEIGHTS
+        assert DEFAULT_HEAD_PLANES == (1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8)
+        assert isinstance(tiny.head_transform, sdca_geom.GroupBEVTransform)
+        assert tiny.head_transform.plane_heights == DEFAULT_HEAD_PLANES
+        assert isinstance(tiny.feet_transform, sdca_geom.BEVTransform)
+        assert tiny.feet_transform.plane_height == 0.0
+        for t in (tiny.head_transform, tiny.feet_transform):
+            assert not list(t.parameters()) and not list(t.buffers())
+        assert not any(k.startswith(("head_transform", "feet_transform")) for k in tiny.state_dict())
+
+    @pytest.mark.parametrize(
+        ("overrides", "with_camera", "teacher", "bev_size"),
+        [
+            ({}, False, False, None),
+            ({}, True, False, None),
+            ({}, True, True, None),
+            ({}, False, False, (48, 80)),
+            ({"use_head": False}, True, False, None),
+            ({"use_feet": False}, False, False, None),
+            ({"group_transform": False}, True, False, None),
+        ],
+        ids=["fov", "camera", "teacher", "bev-size", "feet-only", "head-only", "no-group"],
+    )
+    def test_forward_equals_the_hand_written_warp(self, overrides, with_camera, teacher, bev_size):
+        # The forward through sdca_geom's GroundCamera.from_fov / GroupBEVTransform / BEVTransform
+        # equals, bit for bit, the BEV branch written out by hand as it was before the model used them:
+        # intrinsics from the field of view by the formula, scaled by 1/8, one bev_warp call per branch.
+        torch.manual_seed(0)
+        net = build_bevnet("bevnet-tiny", **overrides).eval()
+        image = torch.randn(2, 3, H, W, generator=torch.Generator().manual_seed(1))
+        cam = make_camera(2) if with_camera else None
+        with torch.no_grad():
+            out = net(image, cam, teacher_forcing=teacher, bev_size=bev_size)
+            ref = reference_bev_map(net, image, cam, teacher, bev_size or (H, W))
+        assert torch.equal(out["bev_map"], ref)
 
     def test_feature_bev_is_stride_8_of_full_bev(self):
         # A BEV feature pixel covers 8x8 pixels of the full-resolution BEV map: s_feat = 8 s_full.

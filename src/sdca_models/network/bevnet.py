@@ -1,4 +1,4 @@
-r"""BEV-Net (paper §4 and supplement "Network Architecture") in plain PyTorch.
+r"""BEV-Net (paper §4 and supplement C, "Network Architecture") in plain PyTorch.
 
 Branches (``docs/model.md`` has the figure-free description and every design decision):
 
@@ -8,13 +8,16 @@ Branches (``docs/model.md`` has the figure-free description and every design dec
 * **pose** — :class:`PoseBranch`: a ResNet-101 feature extractor and fully connected layers regressing
   the camera height ``h = h_min + softplus(z_h)`` (metres, > ``h_min``) and pitch
   ``θ = θ_min + (π/2 − θ_min)·sigmoid(z_θ)`` (radians, in ``[θ_min, π/2]``, ``θ_min = sdca_geom.PITCH_MIN``).
-* **bev** — the BEV-Transform of the feet features at plane 0 and the group BEV-Transform of the head
-  features at planes 1.1, 1.2, …, 1.8 m (both by :func:`sdca_geom.bev_warp`, intrinsics scaled to the
-  stride-8 feature map), the spatial self-attention fusion of the head planes (:class:`PlaneAttention`,
-  softmax across planes), and the BEV decoder on the concatenated head + feet BEV features.
+* **bev** — the BEV-Transform (eqs. 9-10) of the feet features at plane 0
+  (:class:`sdca_geom.BEVTransform`) and the group BEV-Transform of the head features at planes 1.1,
+  1.2, …, 1.8 m (:class:`sdca_geom.GroupBEVTransform`, :data:`sdca_geom.HEAD_PLANE_HEIGHTS`), both with
+  the camera of :class:`sdca_geom.GroundCamera` scaled to the stride-8 feature map (§4.2); the spatial
+  self-attention fusion of the head planes (:class:`PlaneAttention`, softmax across planes, §4.3); and
+  the BEV decoder on the concatenated head + feet BEV features.
 
-All heatmaps the network outputs are *magnified*: ``M̂ ≈ m·M`` with ``m = 100`` as in the loss of §4.4;
-divide by ``m`` (:func:`density`) to get people per pixel.
+All heatmaps the network outputs are *magnified*: ``M̂ ≈ m·M`` with ``m =``
+:data:`~sdca_models.network.losses.MAGNIFICATION` as in the loss (11); divide by ``m`` (:func:`density`)
+to get people per pixel.
 """
 
 from __future__ import annotations
@@ -53,9 +56,10 @@ __all__ = [
     "density",
 ]
 
-#: Head plane heights of the group BEV-Transform (paper §4.3), metres above the ground.
-DEFAULT_HEAD_PLANES: tuple[float, ...] = (1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8)
-#: The parameter groups / branches exposed for the staged training recipe.
+#: Head plane heights of the group BEV-Transform (paper §4.3), metres: sdca_geom's, defined there once.
+DEFAULT_HEAD_PLANES: tuple[float, ...] = sdca_geom.HEAD_PLANE_HEIGHTS
+#: The branches (parameter groups) of the staged training recipe, in this order everywhere: the keys
+#: of :meth:`BEVNet.branches` and the names a training stage may list.
 BRANCHES: tuple[str, ...] = ("head", "feet", "pose", "bev")
 #: Stride of the IV encoder; the BEV feature map has the same stride relative to the BEV heatmap.
 STRIDE = 8
@@ -79,8 +83,8 @@ class BEVNetConfig:
         attention: hidden widths of the three-conv attention net (3x3 convs, last → 1 logit map).
         attention_shared: one attention net for every plane (True) or one per plane (False).
         use_head, use_feet: keep the head / feet branch (Table 1 "Feet only" / "Head only" ablations).
-        group_transform: head features at ``head_planes`` with attention (True) or at the single
-            ``single_head_plane`` (Table 1 "No group transf.").
+        group_transform: head features at ``head_planes`` (True) or at the single
+            ``single_head_plane`` (Table 1 "No group transf."; no fusion then).
         head_planes: plane heights (m) of the group BEV-Transform.
         single_head_plane: the head plane height (m) without the group transform.
         teacher_forcing: warp with the ground-truth pose of the camera passed to ``forward`` instead
@@ -377,8 +381,12 @@ class BEVNet(nn.Module):
     """The multi-branch BEV-Net (paper Fig. 2, §4).
 
     Submodules: ``head``, ``feet`` (:class:`IVBranch`, absent in the "Feet only" / "Head only"
-    ablations), ``pose`` (:class:`PoseBranch`), ``attention`` (:class:`PlaneAttention`, only with the
-    head branch and more than one head plane) and ``bev_decoder`` (:class:`ConvDecoder`).
+    ablations), ``pose`` (:class:`PoseBranch`), ``head_transform``
+    (:class:`sdca_geom.GroupBEVTransform` onto the head planes) and ``feet_transform``
+    (:class:`sdca_geom.BEVTransform` onto the ground), each with its IV branch; ``attention``
+    (:class:`PlaneAttention`, only with the head branch and more than one head plane) and
+    ``bev_decoder`` (:class:`ConvDecoder`). The transforms hold no parameters or buffers: the state
+    dict is that of the branches.
 
     Example:
         >>> net = build_bevnet("bevnet-tiny")
@@ -396,6 +404,9 @@ class BEVNet(nn.Module):
         self.pose = PoseBranch(cfg)
         c = (self.head or self.feet).out_channels
         self.head_planes = cfg.planes
+        # BEV size None: the transforms' BEV feature map has the feature map's size (forward's default).
+        self.head_transform = sdca_geom.GroupBEVTransform(self.head_planes) if cfg.use_head else None
+        self.feet_transform = sdca_geom.BEVTransform(0.0) if cfg.use_feet else None
         self.attention = (
             PlaneAttention(c, cfg.attention, len(self.head_planes), cfg.attention_shared)
             if cfg.use_head and len(self.head_planes) > 1
@@ -514,29 +525,11 @@ class BEVNet(nn.Module):
             if branch is not None:
                 feats[name], out[f"{name}_map"] = branch(image)
 
-        # Intrinsics of the stride-8 feature map (paper §4.2: scaled with the map; H/8 and W/8 exactly).
-        scale = 1.0 / STRIDE
-        if camera is None:
-            fov_u, fov_v = sdca_geom.CITYUHK_FOV_DEG
-            intr = [sdca_geom.focal_from_fov(W, fov_u), sdca_geom.focal_from_fov(H, fov_v), W / 2.0, H / 2.0]
-            fu, fv, uc, vc = (height.new_full(height.shape, v * scale) for v in intr)
-        else:
-            cam = camera.to(device=image.device, dtype=image.dtype)
-            fu, fv, uc, vc = (t * scale for t in cam.as_tuple()[2:])
-        if teacher:
-            warp_h, warp_p = cam.height, cam.pitch
-        else:
-            warp_h, warp_p = height, pitch
-        bev_feat_size = (H_B // STRIDE, W_B // STRIDE)
-
-        def warp(x: Tensor, planes: Sequence[float]) -> Tensor:
-            return sdca_geom.bev_warp(
-                x, warp_h, warp_p, fu, fv, uc, vc, plane_heights=tuple(planes), bev_size=bev_feat_size
-            )
-
+        cam = self._warp_camera(image, camera, height, pitch, teacher)
+        head_transform, feet_transform = self._transforms((H_B // STRIDE, W_B // STRIDE), (H, W))
         bev_parts = []
-        if "head" in feats:
-            planes = warp(feats["head"], self.head_planes)  # (B, M, C, h_B, w_B)
+        if head_transform is not None:
+            planes = head_transform(feats["head"], cam)  # (B, M, C, H_B/8, W_B/8)
             if self.attention is not None:
                 head_bev, weights = self.attention(planes)
                 if return_attention:
@@ -544,10 +537,43 @@ class BEVNet(nn.Module):
             else:
                 head_bev = planes[:, 0]
             bev_parts.append(head_bev)
-        if "feet" in feats:
-            bev_parts.append(warp(feats["feet"], (0.0,))[:, 0])
+        if feet_transform is not None:
+            bev_parts.append(feet_transform(feats["feet"], cam))
         out["bev_map"] = self.bev_decoder(torch.cat(bev_parts, dim=1))
         return out
+
+    def _warp_camera(
+        self,
+        image: Tensor,
+        camera: sdca_geom.GroundCamera | None,
+        height: Tensor,
+        pitch: Tensor,
+        teacher: bool,
+    ) -> sdca_geom.GroundCamera:
+        """The cameras of the BEV-Transform: intrinsics of the stride-8 feature map (§4.2), the
+        ground-truth pose with teacher forcing, else the predicted one."""
+        if camera is None:  # CityUHK-X's field of view at the image size
+            cam = sdca_geom.GroundCamera.from_fov(height, pitch, tuple(image.shape[-2:]))
+        else:
+            cam = camera.to(device=image.device, dtype=image.dtype)
+            if not teacher:
+                cam = cam.with_pose(height, pitch)
+        return cam.scaled(1.0 / STRIDE)
+
+    def _transforms(
+        self, bev_feat_size: tuple[int, int], image_size: tuple[int, int]
+    ) -> tuple[nn.Module | None, nn.Module | None]:
+        """The head and feet transforms for a BEV feature map of ``bev_feat_size``: the model's own
+        when it is the feature map's size, else transforms of the same planes at that size."""
+        if bev_feat_size == (image_size[0] // STRIDE, image_size[1] // STRIDE):
+            return self.head_transform, self.feet_transform
+        head = (
+            None
+            if self.head_transform is None
+            else sdca_geom.GroupBEVTransform(self.head_planes, bev_feat_size)
+        )
+        feet = None if self.feet_transform is None else sdca_geom.BEVTransform(0.0, bev_feat_size)
+        return head, feet
 
 
 def build_bevnet(
