@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shlex
 from pathlib import Path
 
 import pytest
@@ -327,6 +328,57 @@ class TestTinyRun:
         a = load_checkpoint(out / "epoch_0001.pt")["model"]
         b = load_checkpoint(tmp_path / "again" / "last.pt")["model"]
         assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+class TestMissingData:
+    """A config whose data is missing fails in one line that gives the ``sdca synth`` command making it."""
+
+    @pytest.mark.parametrize(
+        ("name", "command"),
+        [
+            ("bevnet-small.toml", "sdca synth data/synth-small --preset small"),
+            ("bevnet.toml", "sdca synth data/synth --preset default"),
+            (
+                "acceptance-small.toml",  # from its [synth] table
+                "sdca synth data/synth-acceptance --preset small --num-scenes 40 --images-per-scene 75 "
+                "--sigma 2.5 --seed 0",
+            ),
+        ],
+    )
+    def test_synth_command_of_the_shipped_configs(self, name, command):
+        from sdca_models.training.datasets import synth_command
+
+        assert synth_command(load_config(REPO / "configs" / name)) == command
+
+    def test_cli_names_the_command(self, tmp_path, capsys):
+        # The README's researcher block ran `sdca train configs/bevnet-small.toml` without its data.
+        missing = tmp_path / "no data here"
+        rc = cli_main(["train", str(REPO / "configs/bevnet-small.toml"), "--data", str(missing), "--quiet"])
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.strip().splitlines()) == 1
+        assert f"data.root: {missing} does not exist" in err
+        assert f"`sdca synth '{missing}' --preset small`" in err
+
+    @pytest.mark.slow
+    def test_the_command_makes_the_data(self, tmp_path):
+        from sdca_models.training.datasets import build_datasets
+
+        root = tmp_path / "gen"
+        root.mkdir()  # an empty folder: no scene file yet
+        synth = {"preset": "small", "image_size": [64, 96], "num_scenes": 2, "images_per_scene": 5, "seed": 1}
+        synth.update(workers=1, compression=None)  # a few seconds: no process pool, no gzip
+        out = tmp_path / "out"
+        cfg = config_from_dict({"out_dir": str(out), "data": {"root": str(root)}, "synth": synth})
+        with pytest.raises(ConfigError, match="holds no scene_NNN.h5 files; make the data with `") as info:
+            build_datasets(cfg)
+        argv = shlex.split(str(info.value).split("`")[1])
+        assert argv[:2] == ["sdca", "synth"]
+        assert cli_main([*argv[1:], "--quiet"]) == 0
+        train, val = build_datasets(cfg)  # the config's data now exists
+        parts = json.loads((root / "splits.json").read_text())["protocols"]["mixed"]
+        assert (len(train), len(val)) == (len(parts["train"]), len(parts["val"])) and len(train) > 0
+        assert len(list(root.glob("scene_*.h5"))) == 2
+        assert not out.exists()  # nothing was written for the run
 
 
 @pytest.mark.slow

@@ -163,6 +163,8 @@ class Trainer:
                     "values and is no longer bit-for-bit the original",
                     stacklevel=3,
                 )
+        # The data first: a missing or unusable data set fails before any file is written.
+        self.train_ds, self.val_ds = build_datasets(cfg)
         if env.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
         D.barrier(env)
@@ -180,7 +182,6 @@ class Trainer:
             model.parameters(), lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay
         )
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp == "fp16")
-        self.train_ds, self.val_ds = build_datasets(cfg)
         self.sampler = D.EpochSampler(
             len(self.train_ds),
             rank=env.rank,
@@ -573,7 +574,12 @@ class Trainer:
 
 
 def train(cfg: TrainConfig, *, resume: bool = False, progress: bool | None = None) -> dict[str, Any]:
-    """Run :class:`Trainer` (joining the torchrun process group when there is one); the summary."""
+    """Run :class:`Trainer` (joining the torchrun process group when there is one); the summary.
+
+    ``data.root`` is generated first from the config's ``[synth]`` table when it holds no scene file;
+    without one, a missing data set is a :class:`ConfigError` that gives the ``sdca synth`` command
+    (:func:`~sdca_models.training.datasets.ensure_data`).
+    """
     env = D.init_distributed(cfg.runtime.device)
     try:
         ensure_data(cfg, env, progress=cfg.log.progress if progress is None else progress)
