@@ -142,6 +142,59 @@ class TestEllipsoidConics:
 
 
 # ------------------------------------------------------------------------------------------------
+# Camera poses and min_bev_width_m.
+# ------------------------------------------------------------------------------------------------
+
+
+def _bev_width_ref(h: float, pitch: float, size: tuple[int, int]) -> float:
+    """Width of the BEV map (BEV size = image size), metres: W_B times the supplement's scale
+    s = (2 v_c / H_B) h / (sin θ (v_c cos θ + f_v sin θ))."""
+    _, fv, _, vc = _cam(h, pitch, size)
+    s = (2 * vc / size[0]) * h / (math.sin(pitch) * (vc * math.cos(pitch) + fv * math.sin(pitch)))
+    return s * size[1]
+
+
+class TestPoses:
+    def test_base_poses_are_wide_enough(self):
+        cfg = S.SynthConfig.preset("small", min_bev_width_m=20.0)
+        for i in range(6):
+            sc = S.sample_scene(cfg, i)
+            assert _bev_width_ref(sc.height, sc.pitch, cfg.image_size) >= 20.0 - 1e-6
+
+    def test_a_width_no_pose_reaches_is_refused(self):
+        """min_bev_width_m = 1e6 was accepted and gave a 19.1 m BEV; the widest pose (16 m, 10°) is ~174 m."""
+        widest = _bev_width_ref(16.0, math.radians(10.0), (96, 128))
+        with pytest.raises(ValueError, match=r"min_bev_width_m = 1e\+06 m.*widest 174\.5 m"):
+            S.SynthConfig.preset("small", min_bev_width_m=1e6)
+        with pytest.raises(ValueError, match="min_bev_width_m"):
+            S.SynthConfig.preset("small", min_bev_width_m=1.001 * widest)
+        with pytest.raises(ValueError, match="min_bev_width_m"):
+            S.SynthConfig.preset("small", min_bev_width_m=float("nan"))
+        S.SynthConfig.preset("small", min_bev_width_m=0.999 * widest)  # reachable: accepted
+
+    def test_a_width_only_a_sliver_reaches_raises_when_drawn(self):
+        """Only poses within ~0.5 % of (16 m, 10°) are that wide: 200 draws miss, and the scene says so
+        instead of keeping the last (narrow) draw."""
+        widest = _bev_width_ref(16.0, math.radians(10.0), (96, 128))
+        cfg = S.SynthConfig.preset("small", min_bev_width_m=0.995 * widest)
+        with pytest.raises(ValueError, match=r"min_bev_width_m = .* none of 200 camera poses"):
+            S.sample_scene(cfg, 0)
+
+    def test_jitter_fallback_warns_and_keeps_the_base_pose(self, monkeypatch):
+        from sdca_models.data.synthetic import poses
+
+        cfg = S.SynthConfig.preset("small")
+        base = (5.0, math.radians(30.0))
+        # Every jittered pose is "too narrow", the base pose is not.
+        monkeypatch.setattr(poses, "bev_width_m", lambda h, th, c: 1e3 if (h, th) == base else 0.0)
+        with pytest.warns(RuntimeWarning, match="min_bev_width_m.*base pose unjittered"):
+            assert poses.sample_pose(cfg, base, np.random.default_rng(0)) == base
+        monkeypatch.setattr(poses, "bev_width_m", lambda h, th, c: 0.0)
+        with pytest.raises(ValueError, match=r"min_bev_width_m.*base pose h = 5\.00 m"):
+            poses.sample_pose(cfg, base, np.random.default_rng(0))
+
+
+# ------------------------------------------------------------------------------------------------
 # Generated scenes.
 # ------------------------------------------------------------------------------------------------
 
@@ -475,3 +528,26 @@ def test_config_errors():
         S.SynthConfig(people_range=(0, 5))
     with pytest.raises(ValueError, match="height_range"):
         S.SynthConfig(height_range=(1.5, 4.0))
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("num_scenes", -1),
+        ("images_per_scene", 0),
+        ("num_scenes", 2.5),
+        ("image_size", (0, 0)),
+        ("bev_size", (8, 8)),
+        ("sigma", 0.0),
+        ("sigma", float("nan")),
+        ("seed", -1),
+        ("seed", True),
+        ("compression", "zip"),
+        ("in_bev_fraction", 1.5),
+        ("pose_jitter_deg", -1.0),
+        ("fov_deg", (0.0, 44.6)),
+    ],
+)
+def test_config_field_errors_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        S.SynthConfig(**{field: value})

@@ -8,7 +8,7 @@ import torch
 
 import sdca_geom as g
 
-__all__ = ["make_camera", "project", "projection_matrix"]
+__all__ = ["bev_width", "make_camera", "project", "projection_matrix"]
 
 
 def make_camera(
@@ -39,3 +39,20 @@ def project(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(3, 4)`` matrix, ``(n, 3)`` points -> ``(uv (n, 2), depth (n,))``."""
     p = X @ P[:, :3].T + P[:, 3]
     return p[:, :2] / p[:, 2:3], p[:, 2]
+
+
+def bev_width(
+    height: float,
+    pitch: float,
+    image_size: tuple[int, int],
+    bev_size: tuple[int, int],
+    fov_deg: tuple[float, float] = g.CITYUHK_FOV_DEG,
+) -> float:
+    """Width across of the BEV map (``W_B`` times :func:`sdca_geom.bev_scale`) of one camera, metres.
+
+    Proportional to ``height``; over the pitch it has one minimum in ``(0, π/2]`` (the scale is
+    ``∝ 1 / (sin θ (v_c cos θ + f_v sin θ))`` and that denominator rises, then falls), so over a range of
+    poses it is widest at the greatest height and one of the two end pitches.
+    """
+    cam = make_camera(height, pitch, image_size, fov_deg)
+    return float(cam.bev_scale(bev_size[0])[0]) * bev_size[1]

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field, replace
 
 import sdca_geom as g
+from sdca_models.data.synthetic.camera import bev_width
 
 __all__ = ["PRESETS", "SynthConfig", "with_overrides"]
 
@@ -27,7 +30,8 @@ class SynthConfig:
         pitch_range_deg, height_range: base camera poses (CityUHK-X: 10°–65°, 2.2–16 m).
         pose_jitter_deg, height_jitter: per-image variation of a scene's pose (± uniform; height relative).
         min_bev_width_m: poses whose BEV map spans fewer metres across are redrawn (a 2.2 m camera pitched
-            65° sees one paving slab: no crowd scene).
+            65° sees one paving slab: no crowd scene). A width that no pose of the ranges reaches raises
+            ``ValueError`` here; one that only a sliver of them reaches raises it when a scene is drawn.
         sigma: Gaussian σ of the maps in pixels (paper: 5).
         in_bev_fraction: share of group centres drawn inside the BEV region (the rest anywhere visible).
         child_fraction: share of children (1.1–1.45 m; adults N(1.70, 0.075) m clipped to 1.5–1.95 m).
@@ -38,6 +42,9 @@ class SynthConfig:
             unoccluded.
         seed: master seed.
         compression: HDF5 compression of the scene files (``"gzip"``, ``"lzf"`` or None).
+
+    Raises:
+        ValueError: a field out of its range, naming the field and the value.
     """
 
     image_size: tuple[int, int] = (384, 512)
@@ -77,10 +84,45 @@ class SynthConfig:
             raise ValueError(
                 f"height_range must be above the tallest person (2 m), got {self.height_range!r}"
             )
-        if self.num_scenes < 1 or self.images_per_scene < 1:
-            raise ValueError("num_scenes and images_per_scene must be >= 1")
+        for name in ("num_scenes", "images_per_scene"):
+            v = getattr(self, name)
+            if not (isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         if len(self.group_size_probs) != 6 or abs(sum(self.group_size_probs) - 1) > 1e-6:
             raise ValueError("group_size_probs must be 6 probabilities (sizes 1..6) summing to 1")
+        if self.bev_size is not None:
+            hb, wb = self.bev_size
+            if not (isinstance(hb, int) and isinstance(wb, int) and hb >= 16 and wb >= 16):
+                raise ValueError(f"bev_size must be None or two integers >= 16, got {self.bev_size!r}")
+        f0, f1 = self.fov_deg
+        if not (0 < f0 < 180 and 0 < f1 < 180):
+            raise ValueError(f"fov_deg must be two angles in (0, 180) degrees, got {self.fov_deg!r}")
+        for name in ("in_bev_fraction", "child_fraction", "close_share", "visible_threshold"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be a share in [0, 1], got {v!r}")
+        for name in ("pose_jitter_deg", "height_jitter", "min_spacing"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not (math.isfinite(self.sigma) and self.sigma > 0):
+            raise ValueError(f"sigma must be a finite number of pixels > 0, got {self.sigma!r}")
+        seed_ok = isinstance(self.seed, numbers.Integral) and not isinstance(self.seed, bool)
+        if not (seed_ok and self.seed >= 0):
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if self.compression not in ("gzip", "lzf", None):
+            raise ValueError(f"compression must be 'gzip', 'lzf' or None, got {self.compression!r}")
+        if not (math.isfinite(self.min_bev_width_m) and self.min_bev_width_m >= 0):
+            raise ValueError(f"min_bev_width_m must be a finite number >= 0, got {self.min_bev_width_m!r}")
+        # The widest BEV of the pose ranges: at the greatest height and an end pitch (camera.bev_width).
+        widest = max(
+            bev_width(h1, math.radians(p), self.image_size, self.bev, self.fov_deg) for p in (p0, p1)
+        )
+        if widest < self.min_bev_width_m:
+            raise ValueError(
+                f"min_bev_width_m = {self.min_bev_width_m:g} m is wider than any BEV map of pitch_range_deg "
+                f"{self.pitch_range_deg} and height_range {self.height_range} (widest {widest:.1f} m)"
+            )
 
     @property
     def bev(self) -> tuple[int, int]:
