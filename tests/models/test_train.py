@@ -381,6 +381,54 @@ class TestMissingData:
         assert not out.exists()  # nothing was written for the run
 
 
+def _one_line_exit_2(argv: list[str], capsys) -> str:
+    """Run ``sdca ARGV``; it must exit 2 with one line on stderr (no traceback). Returns the line."""
+    rc = cli_main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert err.startswith("sdca train: ")
+    return err
+
+
+class TestUserErrors:
+    """Mistakes in the files ``sdca train`` is given: one line naming the file or key, exit 2."""
+
+    def test_binary_config(self, tmp_path, capsys):
+        path = tmp_path / "c.toml"
+        path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe\x00")  # a picture saved under a config's name
+        err = _one_line_exit_2(["train", str(path)], capsys)
+        assert f"{path}: not a text file" in err
+
+    def test_garbled_yaml_is_one_line(self, tmp_path, capsys):
+        pytest.importorskip("yaml")
+        path = tmp_path / "c.yaml"
+        path.write_text("seed: [1, 2\ndata: {root: x\n")
+        assert f"{path}: not valid YAML" in _one_line_exit_2(["train", str(path)], capsys)
+
+    def test_unreadable_split_file(self, tmp_path, capsys):
+        root = tmp_path / "data"
+        root.mkdir()
+        (root / "scene_000.h5").write_bytes(b"")  # scene files, but no splits.json
+        err = _one_line_exit_2(
+            ["train", str(REPO / "configs/bevnet-small.toml"), "--data", str(root)], capsys
+        )
+        assert "splits.json" in err
+
+    @pytest.mark.slow
+    @pytest.mark.parametrize("content", [None, b"not a state dict"])
+    def test_weight_files(self, tiny_data, tmp_path, capsys, content):
+        weights = tmp_path / "vgg16_bn.pth"
+        if content is not None:
+            weights.write_bytes(content)
+        cfg = tmp_path / "c.toml"
+        cfg.write_text(
+            f'out_dir = "{tmp_path / "out"}"\n[data]\nroot = "{tiny_data}"\nbatch_size = 2\n'
+            f'[model]\npreset = "bevnet-tiny"\nvgg_weights = "{weights}"\n[[stages]]\nname = "joint"\n'
+        )
+        err = _one_line_exit_2(["train", str(cfg), "--quiet", "--device", "cpu"], capsys)
+        assert "model.vgg_weights" in err and str(weights) in err
+
+
 @pytest.mark.slow
 class TestBudgetsAndErrors:
     def test_time_budget_stops_with_checkpoint(self, tiny_data, tmp_path):

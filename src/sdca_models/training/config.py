@@ -550,23 +550,29 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise ConfigError(f"{path}: no such config file")
     suffix = path.suffix.lower()
-    text = path.read_text(encoding="utf-8")
+    if suffix not in (".toml", ".yaml", ".yml"):
+        raise ConfigError(f"{path}: expected a .toml, .yaml or .yml file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file (byte {exc.start} is no UTF-8)") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be read: {exc.strerror or exc}") from None
     if suffix == ".toml":
         try:
             return tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    if suffix in (".yaml", ".yml"):
-        try:
-            import yaml
-        except ImportError:
-            raise ConfigError(f"{path}: YAML configs need pyyaml (pip install 'sdca[yaml]')") from None
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML: {exc}") from None
-        return {} if data is None else data
-    raise ConfigError(f"{path}: expected a .toml, .yaml or .yml file")
+    try:
+        import yaml
+    except ImportError:
+        raise ConfigError(f"{path}: YAML configs need pyyaml (pip install 'sdca[yaml]')") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        one_line = " ".join(str(exc).split())
+        raise ConfigError(f"{path}: not valid YAML: {one_line}") from None
+    return {} if data is None else data
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

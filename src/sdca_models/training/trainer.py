@@ -45,6 +45,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
+from sdca_models.network.backbones import WeightLoadError
 from sdca_models.network.bevnet import BEVNet, build_bevnet
 from sdca_models.network.losses import bevnet_loss
 from sdca_models.training import distributed as D
@@ -85,14 +86,30 @@ def seed_everything(seed: int) -> None:
 
 
 def build_model(cfg: TrainConfig) -> BEVNet:
-    """The BEV-Net of ``cfg.model`` (preset + ``arch`` overrides, optional local ImageNet weights)."""
+    """The BEV-Net of ``cfg.model`` (preset + ``arch`` overrides, optional local ImageNet weights).
+
+    Raises:
+        ConfigError: a weight file that is missing, unreadable or does not fit (the message names it).
+    """
     m = cfg.model
-    return build_bevnet(
-        m.preset,
-        vgg_weights=m.vgg_weights or None,
-        resnet_weights=m.resnet_weights or None,
-        **_arch_overrides(m.arch),
-    )
+    for key in ("vgg_weights", "resnet_weights"):
+        path = getattr(m, key)
+        if path and not Path(path).is_file():
+            raise ConfigError(f"model.{key}: no such weight file {path!r}")
+    try:
+        return build_bevnet(
+            m.preset,
+            vgg_weights=m.vgg_weights or None,
+            resnet_weights=m.resnet_weights or None,
+            **_arch_overrides(m.arch),
+        )
+    except (OSError, WeightLoadError) as exc:
+        named = [
+            f"model.{k}"
+            for k in ("vgg_weights", "resnet_weights")
+            if getattr(m, k) and getattr(m, k) in str(exc)
+        ]
+        raise ConfigError(f"{' / '.join(named) or 'model weights'}: {exc}") from None
 
 
 def _batch_to(batch: Mapping[str, Tensor], device: torch.device, dtype: torch.dtype) -> dict[str, Tensor]:

@@ -2,18 +2,26 @@
 
 Under ``torchrun --nproc-per-node N`` the same command trains with DistributedDataParallel (gloo on the
 CPU, nccl on CUDA); rank 0 logs and writes the checkpoints.
+
+A user's mistake — a config that does not load, a missing data set (the message gives the ``sdca synth``
+command that makes it), a split or scene file that cannot be used, a weight file that does not fit, a
+checkpoint that cannot be resumed — is one line on stderr and exit status 2
+(:class:`sdca_models.app.cli.UsageError`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
+import os
+
+from sdca_models.app.cli import UsageError
 
 
 def _run(args: argparse.Namespace) -> int:
+    from sdca_models.data import SceneFormatError
     from sdca_models.training.checkpoint import CheckpointError
-    from sdca_models.training.config import ConfigError, load_config
+    from sdca_models.training.config import ConfigError, config_to_dict, load_config
 
     overrides = list(args.set or [])
     if args.out is not None:
@@ -29,22 +37,16 @@ def _run(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:
-        print(f"sdca train: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     if args.print_config:
-        from sdca_models.training.config import config_to_dict
-
         print(json.dumps(config_to_dict(cfg), indent=2))
         return 0
     from sdca_models.training.trainer import train
 
     try:
         summary = train(cfg, resume=args.resume, progress=False if args.quiet else None)
-    except (ConfigError, CheckpointError) as exc:
-        print(f"sdca train: {exc}", file=sys.stderr)
-        return 2
-    import os
-
+    except (ConfigError, CheckpointError, SceneFormatError) as exc:
+        raise UsageError(str(exc)) from None
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(summary, indent=2))
     return 0
