@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 
 import h5py
 import numpy as np
@@ -158,3 +159,77 @@ def test_analyze_bad_input(tmp_path, tiny_checkpoint, capsys):
         main(["analyze", str(bad), "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "o")]) == 2
     )
     assert "cannot read" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------
+# Images of other pixel types.
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def grey_image(demo_run) -> np.ndarray:
+    with h5py.File(demo_run / "data" / "scene_000.h5") as f:
+        rgb = np.transpose(f["image"][0], (1, 2, 0)).astype(np.float64)
+    return np.round(rgb.mean(-1)).astype(np.uint8)  # (96, 128) uint8
+
+
+def test_sixteen_bit_images_are_rescaled(tmp_path, grey_image, tiny_checkpoint):
+    from sdca_models.app.commands.analyze import _load_image
+
+    png8, png16 = tmp_path / "grey8.png", tmp_path / "grey16.png"
+    io.imsave(png8, grey_image, check_contrast=False)
+    io.imsave(png16, grey_image.astype(np.uint16) * 257, check_contrast=False)  # 257 = 65535 / 255
+    assert io.imread(png16).dtype == np.uint16 and int(io.imread(png16).max()) > 255
+    want = np.repeat(grey_image[..., None], 3, axis=-1)
+    np.testing.assert_array_equal(_load_image(png16, (96, 128)), want)
+    np.testing.assert_array_equal(_load_image(png8, (96, 128)), want)
+    # The whole analysis of the 16-bit file is the 8-bit file's.
+    reps = []
+    for png in (png8, png16):
+        out = tmp_path / png.stem
+        argv = ["analyze", str(png), "--checkpoint", str(tiny_checkpoint), "--size", "96", "128"]
+        argv += ["--height", "6", "--pitch", "30", "--pictures", "0", "--out", str(out), "--quiet"]
+        assert main(argv) == 0
+        (rep,) = json.loads((out / "images.json").read_text())
+        reps.append({k: v for k, v in rep.items() if k != "image"})
+    assert reps[0] == reps[1]
+
+
+@pytest.mark.parametrize(
+    ("raw", "want"),
+    [
+        (np.array([[0.0, 0.5], [1.0, 0.25]]), [[0, 128], [255, 64]]),  # floats in [0, 1] times 255
+        (np.array([[0, 65535], [257, 32896]], dtype=np.uint16), [[0, 255], [1, 128]]),
+        (np.array([[False, True], [True, False]]), [[0, 255], [255, 0]]),
+    ],
+)
+def test_pixel_types_scale_by_their_range(tmp_path, monkeypatch, raw, want):
+    import skimage.io
+
+    from sdca_models.app.commands.analyze import _load_image
+
+    monkeypatch.setattr(skimage.io, "imread", lambda path: raw)
+    got = _load_image(tmp_path / "x.tif", (2, 2))
+    np.testing.assert_array_equal(got, np.repeat(np.asarray(want, dtype=np.uint8)[..., None], 3, -1))
+
+
+@pytest.mark.parametrize(
+    ("raw", "needle"),
+    [
+        (np.array([[0.0, 2.0]]), "values in [0, 1]"),
+        (np.array([[-0.5, 0.5]]), "values in [0, 1]"),
+        (np.array([[np.nan, 0.5]]), "values in [0, 1]"),
+        (np.array([[0, 300]], dtype=np.int32), "int32"),
+        (np.zeros((2, 2, 5), dtype=np.uint8), "grey, RGB or RGBA"),
+    ],
+)
+def test_pixel_types_of_unknown_range_are_refused(tmp_path, monkeypatch, raw, needle):
+    import skimage.io
+
+    from sdca_models.app.cli import UsageError
+    from sdca_models.app.commands.analyze import _load_image
+
+    monkeypatch.setattr(skimage.io, "imread", lambda path: raw)
+    with pytest.raises(UsageError, match=re.escape(needle)) as info:
+        _load_image(tmp_path / "x.tif", (2, 2))
+    assert "x.tif" in str(info.value)

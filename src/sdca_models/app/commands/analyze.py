@@ -12,22 +12,54 @@ import argparse
 import math
 import sys
 
+from sdca_models.app.cli import UsageError
+
+
+def _to_unit_range(img, path):
+    """Pixels as float64 in ``[0, 1]``, scaled by the dtype's range: unsigned integers by their maximum
+    (``uint8`` by 255, ``uint16`` by 65535 = 257 × 255), booleans as 0/1, floats as they are if they lie in
+    ``[0, 1]``. Anything else is refused: its range is unknown, and clipping it gives a wrong image."""
+    import numpy as np
+
+    if img.dtype == np.bool_:
+        return img.astype(np.float64)
+    if np.issubdtype(img.dtype, np.unsignedinteger):
+        return img.astype(np.float64) / float(np.iinfo(img.dtype).max)
+    if np.issubdtype(img.dtype, np.floating):
+        lo, hi = (float(img.min()), float(img.max())) if img.size else (0.0, 0.0)
+        if not (math.isfinite(lo) and math.isfinite(hi)) or lo < 0.0 or hi > 1.0:
+            raise UsageError(
+                f"{path}: a floating-point image must hold values in [0, 1], got values in [{lo:g}, {hi:g}]"
+            )
+        return img.astype(np.float64)
+    raise UsageError(
+        f"{path}: pixels of type {img.dtype} are not supported; expected unsigned integers (8 or 16 bits) "
+        "or floating point in [0, 1]"
+    )
+
 
 def _load_image(path, size):
+    """``path`` as ``(H, W, 3)`` uint8 RGB of ``size``: rescaled by its dtype's range
+    (:func:`_to_unit_range`), grey replicated, alpha composited over white, resized bilinearly."""
     import numpy as np
     from skimage import io, transform
-    from skimage.color import gray2rgb, rgba2rgb
 
-    img = io.imread(path)
+    raw = io.imread(path)
+    img = _to_unit_range(np.asarray(raw), path)
+    if img.ndim == 3 and img.shape[-1] in (2, 4):  # grey or colour with alpha: over a white background
+        alpha = img[..., -1:]
+        img = img[..., :-1] * alpha + (1.0 - alpha)
+    if img.ndim == 3 and img.shape[-1] == 1:
+        img = img[..., 0]
     if img.ndim == 2:
-        img = gray2rgb(img)
-    elif img.shape[-1] == 4:
-        img = (rgba2rgb(img) * 255).round().astype(np.uint8)
-    if img.ndim != 3 or img.shape[-1] != 3:
-        raise ValueError(f"{path}: expected an RGB image, got an array of shape {img.shape}")
+        img = np.repeat(img[..., None], 3, axis=-1)
+    if img.ndim != 3 or img.shape[-1] != 3 or 0 in img.shape:
+        raise UsageError(
+            f"{path}: expected a grey, RGB or RGBA image, got an array of shape {tuple(np.shape(raw))}"
+        )
     if tuple(img.shape[:2]) != tuple(size):
         img = transform.resize(img, size, order=1, anti_aliasing=True, preserve_range=True)
-    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+    return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
 
 
 def _run(args: argparse.Namespace) -> int:
