@@ -494,6 +494,154 @@ class TestFiles:
         assert not list(tmp_path.iterdir())
 
 
+# ------------------------------------------------------------------------------------------------
+# A data set's folder: never two data sets mixed, nothing half-written.
+# ------------------------------------------------------------------------------------------------
+
+TINY = S.SynthConfig.preset("small", image_size=(48, 64), num_scenes=3, images_per_scene=1, seed=2)
+
+
+def _snapshot(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def _stems_in_splits(folder):
+    import json
+
+    prot = json.loads((folder / "splits.json").read_text())["protocols"]
+    return {stem for parts in prot.values() for entries in parts.values() for stem, _ in entries}
+
+
+class TestDatasetFolder:
+    def test_a_folder_with_a_data_set_is_refused(self, tmp_path):
+        """Two scenes into a folder of three used to overwrite scene_000/001 and splits.json and keep the old
+        scene_002: two data sets mixed. Now nothing is written."""
+        S.generate_dataset(tmp_path, TINY, workers=1, progress=False)
+        before = _snapshot(tmp_path)
+        with pytest.raises(FileExistsError, match=r"already holds a data set.*overwrite=True"):
+            S.generate_dataset(tmp_path, replace(TINY, num_scenes=2, seed=3), workers=1, progress=False)
+        assert _snapshot(tmp_path) == before
+        (tmp_path / "scene_000.h5").unlink()
+        (tmp_path / "scene_001.h5").unlink()
+        (tmp_path / "scene_002.h5").unlink()
+        with pytest.raises(FileExistsError, match="splits.json"):  # a split file alone is a user's data too
+            S.generate_dataset(tmp_path, TINY, workers=1, progress=False)
+
+    def test_overwrite_removes_the_old_data_set_first(self, tmp_path):
+        S.generate_dataset(tmp_path, TINY, workers=1, progress=False)
+        (tmp_path / "preview.png").write_bytes(b"old picture")
+        (tmp_path / ".scene_007.h5.123.abcd.tmp").write_bytes(b"left by a killed run")
+        (tmp_path / "notes.txt").write_text("the user's")
+        S.generate_dataset(tmp_path, replace(TINY, num_scenes=2), workers=1, progress=False, overwrite=True)
+        assert sorted(p.name for p in tmp_path.iterdir()) == [
+            "notes.txt",
+            "scene_000.h5",
+            "scene_001.h5",
+            "splits.json",
+            "synth_summary.json",
+        ]
+        assert _stems_in_splits(tmp_path) == {"scene_000", "scene_001"}
+
+    def test_a_file_as_out_dir_and_bad_workers(self, tmp_path):
+        (tmp_path / "f").write_text("x")
+        with pytest.raises(NotADirectoryError, match="not a folder"):
+            S.generate_dataset(tmp_path / "f", TINY, workers=1, progress=False)
+        with pytest.raises(ValueError, match="workers"):
+            S.generate_dataset(tmp_path / "d", TINY, workers=0, progress=False)
+        assert not (tmp_path / "d").exists()
+
+    @pytest.mark.slow
+    def test_a_killed_run_leaves_only_complete_scene_files(self, tmp_path):
+        """SIGKILL while the second scene file is being written (no handler runs): the first file is complete,
+        the second exists only as a hidden temp file, there is no splits.json; --force cleans up."""
+        import subprocess
+        import sys
+        import textwrap
+
+        script = textwrap.dedent(
+            f"""
+            import os, signal, h5py
+            from sdca_models.data import synthetic as S
+            real = h5py.File.create_dataset
+            def killing(self, name, *a, **k):
+                if name == "roi_mask" and ".scene_001.h5." in self.filename:
+                    os.kill(os.getpid(), signal.SIGKILL)
+                return real(self, name, *a, **k)
+            h5py.File.create_dataset = killing
+            cfg = S.SynthConfig.preset("small", image_size=(48, 64), num_scenes=3, images_per_scene=1, seed=2)
+            S.generate_dataset({str(tmp_path)!r}, cfg, workers=1, progress=False)
+            """
+        )
+        proc = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=300)
+        assert proc.returncode == -9, proc.stderr.decode()[-2000:]
+        names = sorted(p.name for p in tmp_path.iterdir())
+        assert names[0].startswith(".scene_001.h5.") and names[0].endswith(".tmp")
+        assert names[1:] == ["scene_000.h5"]
+        with open_scene(tmp_path / "scene_000.h5") as f:
+            assert validate_scene(f).n_images == 1
+        S.generate_dataset(tmp_path, TINY, workers=1, progress=False, overwrite=True)
+        assert sorted(p.name for p in tmp_path.iterdir()) == [
+            "scene_000.h5",
+            "scene_001.h5",
+            "scene_002.h5",
+            "splits.json",
+            "synth_summary.json",
+        ]
+
+
+def _synth(tmp_path, capsys, *argv):
+    from sdca_models.app.cli import main
+
+    capsys.readouterr()
+    rc = main(["synth", *argv])
+    return rc, capsys.readouterr().err
+
+
+TINY_ARGS = ("--preset", "small", "--image-size", "48", "64", "--images-per-scene", "1", "--workers", "1")
+
+
+class TestSynthCommand:
+    def test_refuses_an_existing_data_set_unless_force(self, tmp_path, capsys):
+        out = tmp_path / "data"
+        rc, _ = _synth(tmp_path, capsys, str(out), *TINY_ARGS, "--num-scenes", "3", "--quiet")
+        assert rc == 0
+        before = _snapshot(out)
+        rc, err = _synth(tmp_path, capsys, str(out), *TINY_ARGS, "--num-scenes", "2", "--quiet")
+        assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err
+        assert err.startswith("sdca synth: OUT_DIR: ") and "already holds a data set" in err
+        assert "--force" in err
+        assert _snapshot(out) == before
+        rc, _ = _synth(tmp_path, capsys, str(out), *TINY_ARGS, "--num-scenes", "2", "--quiet", "--force")
+        assert rc == 0
+        assert sorted(p.name for p in out.glob("scene_*.h5")) == ["scene_000.h5", "scene_001.h5"]
+        assert _stems_in_splits(out) == {"scene_000", "scene_001"}
+
+    @pytest.mark.parametrize(
+        "args, flag",
+        [
+            (("--num-scenes", "-1"), "--num-scenes"),
+            (("--images-per-scene", "0"), "--images-per-scene"),
+            (("--image-size", "0", "0"), "--image-size"),
+            (("--image-size", "8", "640"), "--image-size"),
+            (("--sigma", "nan"), "--sigma"),
+            (("--sigma", "-1"), "--sigma"),
+            (("--seed", "-1"), "--seed"),
+            (("--workers", "0"), "--workers"),
+        ],
+    )
+    def test_bad_options_are_one_line_exit_2(self, tmp_path, capsys, args, flag):
+        rc, err = _synth(tmp_path, capsys, str(tmp_path / "data"), "--quiet", *args)
+        assert rc == 2 and err.count("\n") == 1 and err.startswith(f"sdca synth: {flag}: expected")
+        assert not (tmp_path / "data").exists()
+
+    def test_out_dir_a_file_or_under_a_file(self, tmp_path, capsys):
+        (tmp_path / "f").write_text("x")
+        for out in (tmp_path / "f", tmp_path / "f" / "sub"):
+            rc, err = _synth(tmp_path, capsys, str(out), "--quiet")
+            assert rc == 2 and err.count("\n") == 1 and err.startswith("sdca synth: OUT_DIR: ")
+        assert (tmp_path / "f").read_text() == "x"
+
+
 @pytest.mark.slow
 def test_cli_synth_with_preview(tmp_path):
     from sdca_models.app.cli import main

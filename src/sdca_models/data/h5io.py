@@ -170,6 +170,28 @@ def validate_scene(f, path: object = None) -> SceneInfo:
     return SceneInfo(env["N"], (env["H"], env["W"]), (env["HB"], env["WB"]), env["K"])
 
 
+def temp_path(path: Path) -> Path:
+    """A unique hidden name next to ``path`` (same file system, so ``os.replace`` onto ``path`` is atomic).
+
+    Its pattern ``.NAME.*.tmp`` lets a later run recognise what a killed one left behind.
+    """
+    return path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temp file and a rename: the file is the old or the new one."""
+    path = Path(path)
+    tmp = temp_path(path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
 def write_scene(
     path: str | os.PathLike,
     arrays: Mapping[str, np.ndarray],
@@ -204,7 +226,7 @@ def write_scene(
     path.parent.mkdir(parents=True, exist_ok=True)
     # A unique hidden name in the destination folder (same file system, so the rename is atomic); h5py
     # creates it with the usual umask permissions.
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    tmp = temp_path(path)
     opts: dict[str, object] = {}
     if compression == "gzip":
         opts = {"compression": "gzip", "compression_opts": 1, "shuffle": True}

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sdca_models.data.h5io import SceneFormatError
+from sdca_models.data.h5io import SceneFormatError, atomic_write_text
 
 __all__ = ["PARTS", "PROTOCOLS", "make_splits", "read_splits", "write_splits"]
 
@@ -69,11 +69,7 @@ def make_splits(
 
 def write_splits(path: str | os.PathLike, splits: Mapping) -> Path:
     """Write a split file (JSON) atomically."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps({"format": "sdca-splits-1", "protocols": splits}, indent=1))
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, json.dumps({"format": "sdca-splits-1", "protocols": splits}, indent=1))
 
 
 def read_splits(path: str | os.PathLike) -> dict[str, dict[str, list[tuple[str, int]]]]:

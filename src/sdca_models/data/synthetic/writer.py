@@ -15,11 +15,11 @@ from pathlib import Path
 import torch
 
 from sdca_models.data.cityuhk.splits import make_splits, write_splits
-from sdca_models.data.h5io import write_scene
+from sdca_models.data.h5io import atomic_write_text, write_scene
 from sdca_models.data.synthetic.arrays import generate_scene, scene_stats
 from sdca_models.data.synthetic.config import SynthConfig
 
-__all__ = ["generate_dataset"]
+__all__ = ["DATASET_FILES", "existing_dataset", "generate_dataset"]
 
 
 def _write_one(args) -> dict:
@@ -54,24 +54,73 @@ def _cfg_json(cfg: SynthConfig) -> dict:
     return d
 
 
+#: Names of a data set in its folder: :func:`generate_dataset` refuses a folder holding any of them.
+DATASET_FILES = ("scene_*.h5", "splits.json", "synth_summary.json")
+#: What ``overwrite=True`` removes besides them: the preview and the temp files of a killed run.
+_LEFTOVERS = (
+    "preview.png",
+    ".preview.png.tmp.png",
+    ".scene_*.h5.*.tmp",
+    ".splits.json.*.tmp",
+    ".synth_summary.json.*.tmp",
+)
+
+
+def existing_dataset(out_dir: str | os.PathLike) -> list[Path]:
+    """The files of a data set (:data:`DATASET_FILES`) in ``out_dir``, sorted; empty if there is none."""
+    out = Path(out_dir)
+    if not out.is_dir():
+        return []
+    return sorted({p for pat in DATASET_FILES for p in out.glob(pat)})
+
+
 def generate_dataset(
-    out_dir: str | os.PathLike, cfg: SynthConfig, workers: int | None = None, progress: bool = True
+    out_dir: str | os.PathLike,
+    cfg: SynthConfig,
+    workers: int | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
 ) -> dict:
     """Write ``scene_NNN.h5`` for every scene, ``splits.json`` and ``synth_summary.json`` to ``out_dir``.
 
+    Every file is written to a hidden temp name and renamed, so a killed run leaves only complete scene
+    files (and no ``splits.json`` if it did not finish).
+
     Args:
-        out_dir: destination folder (created).
+        out_dir: destination folder (created). Other files in it are left alone.
         cfg: the generator configuration.
         workers: processes (default: ``min(2, cpu_count, num_scenes)``); 1 runs in this process.
         progress: show a tqdm bar.
+        overwrite: replace a data set already in ``out_dir``: its scene files, ``splits.json``,
+            ``synth_summary.json``, ``preview.png`` and a killed run's temp files are removed first, so
+            the old and the new data set never mix.
 
     Returns:
         the summary (counts, visible share, violation share, timings).
+
+    Raises:
+        FileExistsError: ``out_dir`` holds a data set (:data:`DATASET_FILES`) and ``overwrite`` is False;
+            nothing is written.
+        NotADirectoryError: ``out_dir`` is a file.
+        ValueError: ``workers`` is not an integer >= 1.
     """
     from tqdm import tqdm
 
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"{out}: exists and is not a folder")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    old = existing_dataset(out)
+    if old and not overwrite:
+        names = ", ".join(p.name for p in old[:3]) + (f" and {len(old) - 3} more" if len(old) > 3 else "")
+        raise FileExistsError(
+            f"{out} already holds a data set ({names}); overwrite=True (sdca synth --force) replaces it"
+        )
     out.mkdir(parents=True, exist_ok=True)
+    if overwrite:
+        for p in sorted({*old, *(q for pat in _LEFTOVERS for q in out.glob(pat))}):
+            p.unlink()
     if workers is None:
         workers = min(2, os.cpu_count() or 1, cfg.num_scenes)
     jobs = [(cfg, i, str(out)) for i in range(cfg.num_scenes)]
@@ -106,7 +155,5 @@ def generate_dataset(
         # time on an otherwise idle machine (plus process start-up).
         "cpu_s_per_image_in_worker": sum(r["cpu_s"] for r in results) / max(images, 1),
     }
-    tmp = out / ".synth_summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, out / "synth_summary.json")
+    atomic_write_text(out / "synth_summary.json", json.dumps(summary, indent=2))
     return summary
