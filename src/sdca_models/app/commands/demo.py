@@ -89,7 +89,7 @@ def _run(args: argparse.Namespace) -> int:
             bev_size=(args.image_height, args.image_width),
             seed=args.seed,
         )
-        generate_dataset(data_dir, cfg, progress=not quiet)
+        generate_dataset(data_dir, cfg, progress=not quiet, overwrite=True)  # --regenerate or unfinished
     raw = CityUHKBEV(data_dir, split=None, normalize=False)
     names = [f"{s}/{i}" for s, i in raw.entries]
 
