@@ -429,6 +429,45 @@ class TestUserErrors:
         assert "model.vgg_weights" in err and str(weights) in err
 
 
+class TestExistingRun:
+    """``sdca train`` into a folder that holds a run: refused without ``--resume`` or ``--force``."""
+
+    @staticmethod
+    def _old_run(out: Path) -> dict[str, bytes]:
+        out.mkdir()
+        files = {"last.pt": b"old checkpoint", "log.jsonl": b'{"kind": "step"}\n', "notes.txt": b"mine"}
+        for name, data in files.items():
+            (out / name).write_bytes(data)
+        return files
+
+    def test_refused_and_untouched(self, tmp_path, capsys):
+        out = tmp_path / "run"
+        files = self._old_run(out)
+        argv = ["train", str(REPO / "configs/bevnet-small.toml"), "--out", str(out), "--data", str(tmp_path)]
+        err = _one_line_exit_2(argv, capsys)
+        assert f"out_dir: {out} already holds a run" in err and "--resume" in err and "--force" in err
+        assert {p.name: p.read_bytes() for p in out.iterdir()} == files
+        assert "give one of them" in _one_line_exit_2([*argv, "--resume", "--force"], capsys)
+
+    @pytest.mark.slow
+    def test_force_starts_over(self, tiny_data, tmp_path, capsys):
+        out = tmp_path / "run"
+        self._old_run(out)
+        (out / "epoch_0007.pt").write_bytes(b"a snapshot of the old run")
+        cfg = tmp_path / "c.toml"
+        cfg.write_text(
+            f'out_dir = "{out}"\n[data]\nroot = "{tiny_data}"\nbatch_size = 2\n'
+            '[model]\npreset = "bevnet-tiny"\n[[stages]]\nname = "joint"\nepochs = 1\n'
+            "[log]\nplot = false\n"
+        )
+        assert cli_main(["train", str(cfg), "--force", "--max-steps", "1", "--quiet", "--device", "cpu"]) == 0
+        assert json.loads(capsys.readouterr().out)["step"] == 1
+        # The old run's files are gone (no stale snapshot beside the new run); the user's own file stays.
+        assert not (out / "epoch_0007.pt").exists() and (out / "notes.txt").read_bytes() == b"mine"
+        assert load_checkpoint(out / "last.pt")["progress"]["step"] == 1
+        assert [json.loads(x)["step"] for x in (out / "log.jsonl").read_text().splitlines()] == [1]
+
+
 @pytest.mark.slow
 class TestBudgetsAndErrors:
     def test_time_budget_stops_with_checkpoint(self, tiny_data, tmp_path):

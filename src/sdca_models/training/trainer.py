@@ -19,7 +19,8 @@ validation score improves, weights-only ``epoch_NNNN.pt`` snapshots if asked. ``
 from ``last.pt`` bit for bit: the model, optimizer, gradient scaler, learning rate, stage, epoch, step,
 position in the epoch's data order (a pure function of seed and epoch, :class:`EpochSampler`), the
 running sums of the epoch's losses and the torch/numpy/python RNG states of every rank are restored, and
-the logs are cut back to the checkpoint.
+the logs are cut back to the checkpoint. A fresh run refuses an ``out_dir`` that holds a run unless
+``force=True``, which deletes that run's files first (never other files).
 
 Logs in ``out_dir`` (:class:`~sdca_models.training.runlog.RunLog`): ``log.jsonl`` (one record per step and
 per epoch: every loss term, learning rate, times, validation losses and SDCA metrics), ``steps.csv``,
@@ -71,11 +72,15 @@ from sdca_models.training.runlog import RunLog
 from sdca_models.training.runtime import use_channels_last
 from sdca_models.training.stages import EpochPlan, plan_epoch
 
-__all__ = ["Trainer", "build_model", "seed_everything", "train"]
+__all__ = ["Trainer", "build_model", "run_files", "seed_everything", "train"]
 
 
 #: Settings a resumed run may change without changing what it computes (budgets, display).
 _RESUME_NEUTRAL = {"runtime.max_steps", "runtime.max_minutes", "log.progress", "log.plot", "data.num_workers"}
+
+#: The files a run writes in ``out_dir`` (``epoch_NNNN.pt`` snapshots and temporary files besides).
+_RUN_FILES = ("last.pt", "best.pt", "log.jsonl", "steps.csv", "epochs.csv", "loss_curves.png", "summary.json")
+_RUN_PATTERNS = ("epoch_[0-9][0-9][0-9][0-9].pt", ".*.tmp")
 
 
 def seed_everything(seed: int) -> None:
@@ -112,6 +117,22 @@ def build_model(cfg: TrainConfig) -> BEVNet:
         raise ConfigError(f"{' / '.join(named) or 'model weights'}: {exc}") from None
 
 
+def run_files(out_dir: str | os.PathLike) -> list[Path]:
+    """The files of a run in ``out_dir`` (checkpoints, snapshots, logs, plots, summary), sorted."""
+    out = Path(out_dir)
+    if not out.is_dir():
+        return []
+    found = {out / n for n in _RUN_FILES if (out / n).is_file()}
+    for pattern in _RUN_PATTERNS:
+        found.update(p for p in out.glob(pattern) if p.is_file())
+    return sorted(found)
+
+
+# --------------------------------------------------------------------------------------------------
+# Trainer
+# --------------------------------------------------------------------------------------------------
+
+
 def _batch_to(batch: Mapping[str, Tensor], device: torch.device, dtype: torch.dtype) -> dict[str, Tensor]:
     nb = device.type == "cuda"
     return {
@@ -126,6 +147,8 @@ class Trainer:
     Args:
         cfg: the run's configuration.
         resume: continue from ``out_dir/last.pt`` (error when it is missing or unreadable).
+        force: start afresh in an ``out_dir`` that holds a run, deleting that run's files
+            (:func:`run_files`); without it (and without ``resume``) such an ``out_dir`` is refused.
         env: the distributed environment (default: :func:`sdca_models.training.distributed.init_distributed`).
         progress: show tqdm bars (default ``cfg.log.progress``); only rank 0 shows them.
 
@@ -138,11 +161,23 @@ class Trainer:
         cfg: TrainConfig,
         *,
         resume: bool = False,
+        force: bool = False,
         env: D.DistEnv | None = None,
         progress: bool | None = None,
     ) -> None:
+        if resume and force:
+            raise ConfigError("resume and force exclude each other: continue a run, or start it over")
         self.cfg = cfg
         self.out = Path(cfg.out_dir)
+        self.force = force
+        if not resume and not force:
+            found = run_files(self.out)
+            if found:
+                names = ", ".join(p.name for p in found[:4]) + (", ..." if len(found) > 4 else "")
+                raise ConfigError(
+                    f"out_dir: {self.out} already holds a run ({names}); continue it with --resume, or "
+                    "start it over with --force (deletes its checkpoints and logs), or choose another --out"
+                )
         self.env = env or D.init_distributed(cfg.runtime.device)
         self.device = self.env.device
         self.progress = cfg.log.progress if progress is None else bool(progress)
@@ -183,6 +218,9 @@ class Trainer:
         # The data first: a missing or unusable data set fails before any file is written.
         self.train_ds, self.val_ds = build_datasets(cfg)
         if env.is_main:
+            if self.force and not self.resume:
+                for p in run_files(self.out):
+                    p.unlink()
             self.out.mkdir(parents=True, exist_ok=True)
         D.barrier(env)
         seed_everything(cfg.seed)
@@ -590,16 +628,19 @@ class Trainer:
             warnings.warn(f"could not draw loss curves: {exc}", stacklevel=2)
 
 
-def train(cfg: TrainConfig, *, resume: bool = False, progress: bool | None = None) -> dict[str, Any]:
+def train(
+    cfg: TrainConfig, *, resume: bool = False, force: bool = False, progress: bool | None = None
+) -> dict[str, Any]:
     """Run :class:`Trainer` (joining the torchrun process group when there is one); the summary.
 
-    ``data.root`` is generated first from the config's ``[synth]`` table when it holds no scene file;
-    without one, a missing data set is a :class:`ConfigError` that gives the ``sdca synth`` command
-    (:func:`~sdca_models.training.datasets.ensure_data`).
+    The ``out_dir`` check comes first; then ``data.root`` is generated from the config's ``[synth]``
+    table when it holds no scene file; without one, a missing data set is a :class:`ConfigError` that
+    gives the ``sdca synth`` command (:func:`~sdca_models.training.datasets.ensure_data`).
     """
     env = D.init_distributed(cfg.runtime.device)
     try:
+        trainer = Trainer(cfg, resume=resume, force=force, env=env, progress=progress)
         ensure_data(cfg, env, progress=cfg.log.progress if progress is None else progress)
-        return Trainer(cfg, resume=resume, env=env, progress=progress).fit()
+        return trainer.fit()
     finally:
         D.destroy()

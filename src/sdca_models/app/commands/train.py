@@ -1,12 +1,12 @@
-"""``sdca train CONFIG [--resume] [--set KEY=VALUE ...]``: the staged BEV-Net recipe (paper §5.1).
+"""``sdca train CONFIG [--resume | --force] [--set KEY=VALUE ...]``: the staged BEV-Net recipe (paper §5.1).
 
 Under ``torchrun --nproc-per-node N`` the same command trains with DistributedDataParallel (gloo on the
 CPU, nccl on CUDA); rank 0 logs and writes the checkpoints.
 
 A user's mistake — a config that does not load, a missing data set (the message gives the ``sdca synth``
 command that makes it), a split or scene file that cannot be used, a weight file that does not fit, a
-checkpoint that cannot be resumed — is one line on stderr and exit status 2
-(:class:`sdca_models.app.cli.UsageError`).
+checkpoint that cannot be resumed, an ``out_dir`` that already holds a run — is one line on stderr and
+exit status 2 (:class:`sdca_models.app.cli.UsageError`).
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ def _run(args: argparse.Namespace) -> int:
     from sdca_models.training.checkpoint import CheckpointError
     from sdca_models.training.config import ConfigError, config_to_dict, load_config
 
+    if args.resume and args.force:
+        raise UsageError("--resume continues the run in OUT_DIR, --force starts it over: give one of them")
     overrides = list(args.set or [])
     if args.out is not None:
         overrides.append(f"out_dir={json.dumps(args.out)}")
@@ -44,7 +46,7 @@ def _run(args: argparse.Namespace) -> int:
     from sdca_models.training.trainer import train
 
     try:
-        summary = train(cfg, resume=args.resume, progress=False if args.quiet else None)
+        summary = train(cfg, resume=args.resume, force=args.force, progress=False if args.quiet else None)
     except (ConfigError, CheckpointError, SceneFormatError) as exc:
         raise UsageError(str(exc)) from None
     if int(os.environ.get("RANK", "0")) == 0:
@@ -57,10 +59,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "train",
         help="train BEV-Net with the staged recipe of the paper (single process or torchrun DDP)",
         description="Train BEV-Net from a TOML/YAML config (docs/training.md). Checkpoints, log.jsonl, "
-        "steps.csv, epochs.csv and loss_curves.png go to the config's out_dir.",
+        "steps.csv, epochs.csv and loss_curves.png go to the config's out_dir; an out_dir that already "
+        "holds a run needs --resume or --force.",
     )
     p.add_argument("config", metavar="CONFIG", help="a .toml or .yaml config file (configs/*.toml)")
     p.add_argument("--resume", action="store_true", help="continue bit-for-bit from OUT_DIR/last.pt")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="start afresh in an OUT_DIR that holds a run: deletes its checkpoints, snapshots and logs",
+    )
     p.add_argument(
         "--set",
         action="append",
