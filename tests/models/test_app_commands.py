@@ -162,7 +162,7 @@ def test_analyze_bad_input(tmp_path, tiny_checkpoint, capsys):
 
 
 # --------------------------------------------------------------------------------------------------
-# Images of other pixel types.
+# Images of other pixel types, and user mistakes: one line on stderr, exit 2, no traceback.
 # --------------------------------------------------------------------------------------------------
 
 
@@ -233,3 +233,142 @@ def test_pixel_types_of_unknown_range_are_refused(tmp_path, monkeypatch, raw, ne
     with pytest.raises(UsageError, match=re.escape(needle)) as info:
         _load_image(tmp_path / "x.tif", (2, 2))
     assert "x.tif" in str(info.value)
+
+
+def _one_line_usage_error(capsys, argv, *needles):
+    """``main(argv)`` returns 2 with one stderr line naming ``needles`` (an exception fails the test)."""
+    rc = main(argv)
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert rc == 2, err
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith(f"sdca {argv[0]}: "), err
+    for needle in needles:
+        assert needle in lines[0], err
+
+
+ANALYZE_MISTAKES = {
+    "negative height": (["--height", "-5", "--pitch", "30"], "--height"),
+    "pitch above 90": (["--height", "5", "--pitch", "95"], "--pitch"),
+    "zero pitch": (["--height", "5", "--pitch", "0"], "--pitch"),
+    "NaN height": (["--height", "nan", "--pitch", "30"], "--height"),
+    "inf pitch": (["--height", "5", "--pitch", "inf"], "--pitch"),
+    "height alone": (["--height", "5"], "--pitch"),
+    "size not a multiple of 8": (["--size", "100", "128"], "--size"),
+    "zero size": (["--size", "0", "0"], "--size"),
+    "size below the network's 32": (["--size", "16", "16"], "--size"),
+    "zero fov": (["--fov", "0", "44"], "--fov"),
+    "NaN fov": (["--fov", "57", "nan"], "--fov"),
+    "fov 180": (["--fov", "180", "44"], "--fov"),
+    "negative safe distance": (["--safe-distance", "-1"], "--safe-distance"),
+    "NaN risk threshold": (["--risk-threshold", "nan"], "--risk-threshold"),
+    "negative pictures": (["--pictures", "-1"], "--pictures"),
+}
+
+
+@pytest.mark.parametrize("case", list(ANALYZE_MISTAKES), ids=list(ANALYZE_MISTAKES))
+def test_analyze_argument_mistakes(case, tmp_path, tiny_checkpoint, grey_image, capsys):
+    extra, flag = ANALYZE_MISTAKES[case]
+    png = tmp_path / "x.png"
+    io.imsave(png, grey_image, check_contrast=False)
+    argv = [
+        "analyze",
+        str(png),
+        "--checkpoint",
+        str(tiny_checkpoint),
+        "--out",
+        str(tmp_path / "o"),
+        "--quiet",
+    ]
+    _one_line_usage_error(capsys, argv + extra, flag)
+    assert not (tmp_path / "o").exists()
+
+
+def test_analyze_file_mistakes(tmp_path, tiny_checkpoint, grey_image, capsys, monkeypatch):
+    png = tmp_path / "x.png"
+    io.imsave(png, grey_image, check_contrast=False)
+    ckpt = str(tiny_checkpoint)
+    base = ["--size", "96", "128", "--quiet"]
+    a_file = tmp_path / "a_file"
+    a_file.write_text("mine")
+    _one_line_usage_error(
+        capsys, ["analyze", str(png), "--checkpoint", ckpt, "--out", str(a_file), *base], "--out"
+    )
+    assert a_file.read_text() == "mine"
+    under = str(a_file / "sub")
+    _one_line_usage_error(capsys, ["analyze", str(png), "--checkpoint", ckpt, "--out", under, *base], "--out")
+    out = str(tmp_path / "o")
+    missing = str(tmp_path / "none.pt")
+    _one_line_usage_error(
+        capsys, ["analyze", str(png), "--checkpoint", missing, "--out", out, *base], "--checkpoint"
+    )
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"PK\x03\x04 not a zip")
+    _one_line_usage_error(
+        capsys, ["analyze", str(png), "--checkpoint", str(corrupt), "--out", out, *base], "--checkpoint"
+    )
+    for bad in (tmp_path / "nothing.png", tmp_path):
+        _one_line_usage_error(
+            capsys, ["analyze", str(png), str(bad), "--checkpoint", ckpt, "--out", out, *base], str(bad)
+        )
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(png.read_bytes()[:200])  # a truncated PNG
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    for bad in (broken, empty):
+        # the good image first: nothing is written when a later image cannot be read
+        _one_line_usage_error(
+            capsys, ["analyze", str(png), str(bad), "--checkpoint", ckpt, "--out", out, *base], bad.name
+        )
+        assert not (tmp_path / "o").exists()
+    from PIL import Image
+
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 1000)  # 96 x 128 is then a "decompression bomb"
+    _one_line_usage_error(
+        capsys, ["analyze", str(png), "--checkpoint", ckpt, "--out", out, *base], "x.png", "large"
+    )
+    assert not (tmp_path / "o").exists()
+
+
+DEMO_MISTAKES = {
+    "no scenes": (["--scenes", "0"], "--scenes"),
+    "negative images per scene": (["--images-per-scene", "-1"], "--images-per-scene"),
+    "negative seed": (["--seed", "-1"], "--seed"),
+    "height not a multiple of 8": (["--image-height", "100"], "--image-height"),
+    "width below 32": (["--image-width", "16"], "--image-width"),
+    "negative camera height": (["--height", "-2"], "--height"),
+    "NaN pitch": (["--pitch", "nan"], "--pitch"),
+    "pitch above 90": (["--pitch", "120"], "--pitch"),
+    "negative pictures": (["--pictures", "-1"], "--pictures"),
+    "predicted pose without a model": (["--predicted-pose"], "--predicted-pose"),
+    "missing checkpoint": (["--checkpoint", "{tmp}/none.pt"], "--checkpoint"),
+    "garbage checkpoint": (["--checkpoint", "{tmp}/garbage.pt"], "--checkpoint"),
+    "out is a file": (["--out", "{tmp}/a_file"], "--out"),
+}
+
+
+@pytest.mark.parametrize("case", list(DEMO_MISTAKES), ids=list(DEMO_MISTAKES))
+def test_demo_argument_mistakes(case, tmp_path, capsys):
+    extra, flag = DEMO_MISTAKES[case]
+    (tmp_path / "a_file").write_text("mine")
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
+    argv = ["demo", "--out", str(tmp_path / "o"), "--scenes", "1", "--images-per-scene", "1"]
+    argv += ["--image-height", "64", "--image-width", "64", "--no-eval", "--pictures", "0", "--quiet"]
+    _one_line_usage_error(capsys, argv + [a.format(tmp=tmp_path) for a in extra], flag)
+    assert not (tmp_path / "o").exists() and (tmp_path / "a_file").read_text() == "mine"
+
+
+def test_demo_with_unreadable_data(tmp_path, capsys):
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "splits.json").write_text("{}")  # data the demo did not write, without scenes
+    argv = ["demo", "--out", str(tmp_path), "--no-eval", "--pictures", "0", "--quiet"]
+    _one_line_usage_error(capsys, argv, "--out", "--regenerate")
+
+
+@pytest.mark.parametrize(
+    ("extra", "flag"),
+    [(["--preset", "nope"], "--preset"), (["--feet-only", "--head-only"], "--feet-only")],
+)
+def test_model_info_mistakes(extra, flag, capsys):
+    _one_line_usage_error(capsys, ["model-info", *extra], flag)
+    assert capsys.readouterr().out == ""

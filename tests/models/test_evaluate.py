@@ -7,6 +7,7 @@ import csv
 import json
 import re
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 import torch
@@ -213,3 +214,61 @@ class TestCLI:
         a = model_predictor(model)(b)
         t = model_predictor(model, teacher_forcing=True)(b)
         assert a.shape == t.shape == b["bev_map"].shape and not torch.allclose(a, t)
+
+
+class TestCLIMistakes:
+    """User mistakes: one stderr line naming the argument, exit 2, no traceback (an exception fails)."""
+
+    @pytest.fixture(scope="class")
+    def checkpoints(self, tmp_path_factory) -> dict[str, Path]:
+        from sdca_models.network.bevnet import build_bevnet
+        from sdca_models.training.checkpoint import FORMAT, atomic_save
+
+        root = tmp_path_factory.mktemp("ckpts")
+        torch.manual_seed(0)
+        net = build_bevnet("bevnet-tiny")
+        state = net.state_dict()
+        key = next(k for k, v in state.items() if v.is_floating_point())
+        state[key] = torch.full_like(state[key], float("nan"))
+        payload = {"format": FORMAT, "kind": "weights", "config": {}, "model_config": net.config.to_dict()}
+        atomic_save({**payload, "model": state, "progress": {}}, root / "nan.pt")
+        (root / "garbage.pt").write_bytes(b"PK\x03\x04 certainly not a zip archive")
+        (root / "a_file").write_text("mine")
+        return {"nan": root / "nan.pt", "garbage": root / "garbage.pt", "file": root / "a_file"}
+
+    CASES: ClassVar[dict[str, tuple[list[str], str]]] = {
+        "batch size 0": (["--batch-size", "0"], "--batch-size"),
+        "max images -1": (["--max-images", "-1"], "--max-images"),
+        "pictures -1": (["--pictures", "-1"], "--pictures"),
+        "device banana": (["--device", "banana"], "--device"),
+        "device cuda:99": (["--device", "cuda:99"], "--device"),
+        "NaN plane height": (["--plane-height", "nan"], "--plane-height"),
+        "sigma 0": (["--sigma", "0"], "--sigma"),
+        "out is a file": (["--out", "{file}"], "--out"),
+        "missing data": (["--data", "{missing}"], "--data"),
+        "unknown split": (["--split", "banana"], "banana"),
+        "model baseline without checkpoint": (["--baseline", "ivnet-head"], "CHECKPOINT"),
+        "missing checkpoint": (["{missing}.pt"], "CHECKPOINT"),
+        "garbage checkpoint": (["{garbage}"], "CHECKPOINT"),
+        "NaN weights": (["{nan}"], "NaN"),
+    }
+
+    @pytest.mark.parametrize("case", list(CASES), ids=list(CASES))
+    def test_one_line_and_exit_2(self, case, data, checkpoints, tmp_path, capsys):
+        extra, needle = self.CASES[case]
+        where = {k: str(v) for k, v in checkpoints.items()} | {"missing": str(tmp_path / "none")}
+        extra = [a.format(**where) for a in extra]
+        argv = ["evaluate", "--data", str(data), "--out", str(tmp_path / "o"), "--quiet"]
+        if not any(a.endswith(".pt") or a == "--baseline" for a in extra):
+            argv += ["--baseline", "cc-oracle"]
+        rc = cli_main(argv + extra)
+        err = capsys.readouterr().err
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
+        assert lines[0].startswith("sdca evaluate: ") and needle in lines[0], err
+        assert not (tmp_path / "o").exists()
+        assert checkpoints["file"].read_text() == "mine"
+
+    def test_max_images_is_checked_by_evaluate(self, dataset):
+        with pytest.raises(ValueError, match="max_images must be >= 0"):
+            evaluate(baseline_predictor("gt-bev"), dataset, max_images=-1)

@@ -181,6 +181,10 @@ def evaluate(
     cfg = cfg or EvalConfig()
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if max_images < 0:
+        raise ValueError(f"max_images must be >= 0 (0 = all), got {max_images}")
+    if pictures < 0:
+        raise ValueError(f"pictures must be >= 0, got {pictures}")
     n = len(dataset) if not max_images else min(max_images, len(dataset))
     if n == 0:
         raise ValueError("the dataset holds no image to evaluate")

@@ -3,16 +3,30 @@
 For public-health readers with their own camera images: a trained BEV-Net predicts the camera pose (or
 takes it from ``--height``/``--pitch``) and the BEV map of people; the analysis reports people in metres,
 pairs closer than the safe distance, local and global risk and compliance shares, as pictures
-(``pictures/*.png``), ``report.md``, ``summary.json``, ``images.json`` and ``people.csv``.
+(``pictures/*.png``), ``report.md``, ``summary.json``, ``images.json``, ``people.csv`` and ``pairs.csv``.
+
+``images.json`` lists at most :data:`sdca_models.app.analytics.MAX_JSON_PAIRS` violating pairs per image
+(the closest) with their total, ``pairs.csv`` every pair; pictures draw at most
+:data:`~sdca_models.app.analytics.MAX_DRAWN_PAIRS` and say so. Images are scaled by their pixel type's
+range (8 or 16 bits, floats in [0, 1]); user mistakes are one line on stderr and exit status 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import sys
 
-from sdca_models.app.cli import UsageError
+from sdca_models.app.cli import (
+    UsageError,
+    check_count,
+    check_number,
+    check_out_dir,
+    checkpoint_magnification,
+    load_model,
+)
+
+#: Errors that reading an image may raise for a file that is not a readable image (PIL, imageio).
+_READ_ERRORS: tuple[type[BaseException], ...] = (OSError, ValueError, SyntaxError, RuntimeError)
 
 
 def _to_unit_range(img, path):
@@ -42,9 +56,15 @@ def _load_image(path, size):
     """``path`` as ``(H, W, 3)`` uint8 RGB of ``size``: rescaled by its dtype's range
     (:func:`_to_unit_range`), grey replicated, alpha composited over white, resized bilinearly."""
     import numpy as np
+    from PIL import Image
     from skimage import io, transform
 
-    raw = io.imread(path)
+    try:
+        raw = io.imread(path)
+    except Image.DecompressionBombError as exc:
+        raise UsageError(f"{path}: refused to decode a very large image ({exc})") from None
+    except _READ_ERRORS as exc:
+        raise UsageError(f"{path}: cannot read the image: {exc}") from None
     img = _to_unit_range(np.asarray(raw), path)
     if img.ndim == 3 and img.shape[-1] in (2, 4):  # grey or colour with alpha: over a white background
         alpha = img[..., -1:]
@@ -62,6 +82,44 @@ def _load_image(path, size):
     return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
 
 
+def _check_args(args: argparse.Namespace) -> None:
+    """Every user mistake named before a model is loaded or a file written."""
+    from pathlib import Path
+
+    if (args.height is None) != (args.pitch is None):
+        raise UsageError("give both --height and --pitch, or neither (then the model predicts them)")
+    if args.height is not None:
+        check_number(
+            "--height", args.height, "the camera height in metres", low=0.0, high=1000.0, low_open=True
+        )
+        check_number("--pitch", args.pitch, "the camera pitch below the horizon in degrees", low=0.1, high=90)
+    from sdca_models.network.bevnet import STRIDE
+
+    H, W = args.size
+    if H < 4 * STRIDE or W < 4 * STRIDE or H % STRIDE or W % STRIDE:
+        raise UsageError(f"--size: expected H W as multiples of {STRIDE}, at least {4 * STRIDE}, got {H} {W}")
+    for name, deg in zip(("horizontal", "vertical"), args.fov, strict=True):
+        check_number(
+            "--fov",
+            deg,
+            f"the {name} field of view in degrees",
+            low=0.0,
+            high=180.0,
+            low_open=True,
+            high_open=True,
+        )
+    check_number("--safe-distance", args.safe_distance, "a distance in metres", low=0.0, low_open=True)
+    check_number("--risk-threshold", args.risk_threshold, "a risk level", low=0.0, low_open=True)
+    check_count("--pictures", args.pictures, 0, "the number of pictures to draw")
+    check_out_dir("--out", args.out)
+    if not Path(args.checkpoint).is_file():
+        raise UsageError(f"--checkpoint: {args.checkpoint}: no such checkpoint file")
+    for path in args.images:
+        if not Path(path).is_file():
+            what = "a folder" if Path(path).is_dir() else "no such file"
+            raise UsageError(f"{path}: {what}; expected an image file (PNG, JPEG, ...)")
+
+
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -72,38 +130,20 @@ def _run(args: argparse.Namespace) -> int:
     from sdca_models.app import analytics as A
     from sdca_models.data import IMAGENET_MEAN, IMAGENET_STD
     from sdca_models.network.bevnet import density
-    from sdca_models.training.checkpoint import CheckpointError
-    from sdca_models.training.loading import load_model
 
-    if (args.height is None) != (args.pitch is None):
-        print(
-            "sdca analyze: give both --height and --pitch, or neither (then the model predicts them)",
-            file=sys.stderr,
-        )
-        return 2
-    try:
-        model, ckpt = load_model(args.checkpoint)
-    except CheckpointError as exc:
-        print(f"sdca analyze: {exc}", file=sys.stderr)
-        return 2
+    _check_args(args)
+    model, ckpt = load_model("--checkpoint", args.checkpoint)
     model.eval()
-    magnification = float(ckpt["config"].get("loss", {}).get("magnification", 100.0))
+    magnification = checkpoint_magnification(ckpt)
     H, W = args.size
-    if H % 8 or W % 8:
-        print(f"sdca analyze: --size must be multiples of 8, got {H} {W}", file=sys.stderr)
-        return 2
     out = Path(args.out)
     mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(3, 1, 1)
     fu = g.focal_from_fov(W, args.fov[0])
     fv = g.focal_from_fov(H, args.fov[1])
-    reports, pictures = [], []
+    reports, to_draw = [], []
     for i, path in enumerate(tqdm(args.images, desc="analyse", disable=args.quiet, leave=False)):
-        try:
-            img = _load_image(path, (H, W))
-        except (OSError, ValueError) as exc:
-            print(f"sdca analyze: cannot read {path}: {exc}", file=sys.stderr)
-            return 2
+        img = _load_image(path, (H, W))
         x = ((torch.from_numpy(img).permute(2, 0, 1).float() / 255 - mean) / std)[None]
         given = args.height is not None
         cam = g.GroundCamera.create(
@@ -119,16 +159,15 @@ def _run(args: argparse.Namespace) -> int:
             bev, cam, names=[name], safe_distance=args.safe_distance, risk_threshold=args.risk_threshold
         )
         reports.append(rep)
-        if len(pictures) < args.pictures:
-            pictures.append(
-                A.save_analysis_picture(
-                    img, cam, bev.double(), rep, out / "pictures" / f"{i:03d}_{Path(path).stem}.png"
-                )
-            )
+        if len(to_draw) < args.pictures:
+            to_draw.append((img, cam, bev.double(), rep, f"{i:03d}_{Path(path).stem}.png"))
+    # Written once every image is read and analysed: a bad image leaves no half-written folder.
+    pictures = [A.save_analysis_picture(*item[:4], out / "pictures" / item[4]) for item in to_draw]
     summary = A.summarize(reports)
     A.write_json(out / "summary.json", summary.to_dict())
     A.write_json(out / "images.json", [r.to_dict() for r in reports])
     A.write_text(out / "people.csv", A.people_csv(reports))
+    A.write_text(out / "pairs.csv", A.pairs_csv(reports))
     A.save_risk_histogram(summary, out / "risk_histogram.png")
     pose = "given" if args.height is not None else "predicted by the model"
     rows = [
@@ -154,7 +193,10 @@ def _run(args: argparse.Namespace) -> int:
     A.write_text(out / "report.md", text)
     if not args.quiet:
         print(text)
-        print(f"wrote {out}/report.md, summary.json, images.json, people.csv and {len(pictures)} pictures")
+        print(
+            f"wrote {out}/report.md, summary.json, images.json, people.csv, pairs.csv and "
+            f"{len(pictures)} pictures"
+        )
     return 0
 
 
@@ -174,7 +216,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         nargs=2,
         default=(384, 512),
         metavar=("H", "W"),
-        help="image size the model runs at (default 384 512; multiples of 8)",
+        help="image size the model runs at (default 384 512; multiples of 8, at least 32)",
     )
     p.add_argument(
         "--fov",

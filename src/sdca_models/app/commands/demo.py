@@ -15,8 +15,16 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import time
+
+from sdca_models.app.cli import (
+    UsageError,
+    check_count,
+    check_number,
+    check_out_dir,
+    checkpoint_magnification,
+    load_model,
+)
 
 
 def _geometry_report(height: float, pitch_deg: float, image_size: tuple[int, int]) -> str:
@@ -58,6 +66,28 @@ def _geometry_report(height: float, pitch_deg: float, image_size: tuple[int, int
     return "\n".join(lines)
 
 
+def _check_args(args: argparse.Namespace) -> None:
+    """Every user mistake named before anything is generated or written."""
+    from pathlib import Path
+
+    from sdca_models.network.bevnet import STRIDE
+
+    check_count("--scenes", args.scenes, 1, "the number of synthetic scenes")
+    check_count("--images-per-scene", args.images_per_scene, 1, "the number of images per scene")
+    check_count("--seed", args.seed, 0, "a random seed")
+    check_count("--pictures", args.pictures, 0, "the number of pictures to draw")
+    for flag, size in (("--image-height", args.image_height), ("--image-width", args.image_width)):
+        if size < 4 * STRIDE or size % STRIDE:
+            raise UsageError(f"{flag}: expected a multiple of {STRIDE}, at least {4 * STRIDE}, got {size}")
+    check_number("--height", args.height, "the camera height in metres", low=0.0, high=1000.0, low_open=True)
+    check_number("--pitch", args.pitch, "the camera pitch below the horizon in degrees", low=0.1, high=90)
+    check_out_dir("--out", args.out)
+    if args.predicted_pose and not args.checkpoint:
+        raise UsageError("--predicted-pose: needs --checkpoint (the pose is the model's prediction)")
+    if args.checkpoint and not Path(args.checkpoint).is_file():
+        raise UsageError(f"--checkpoint: {args.checkpoint}: no such checkpoint file")
+
+
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -69,6 +99,12 @@ def _run(args: argparse.Namespace) -> int:
     from sdca_models.data import CityUHKBEV, camera_from_batch, collate_sdca
     from sdca_models.data.synthetic import SynthConfig, generate_dataset
 
+    _check_args(args)
+    model = None
+    if args.checkpoint:  # before anything is written: a bad checkpoint leaves no data behind
+        model, ckpt = load_model("--checkpoint", args.checkpoint)
+        magnification = checkpoint_magnification(ckpt)
+        model.eval()
     t0 = time.perf_counter()
     out = Path(args.out)
     quiet = args.quiet
@@ -90,22 +126,16 @@ def _run(args: argparse.Namespace) -> int:
             seed=args.seed,
         )
         generate_dataset(data_dir, cfg, progress=not quiet, overwrite=True)  # --regenerate or unfinished
-    raw = CityUHKBEV(data_dir, split=None, normalize=False)
+    try:
+        raw = CityUHKBEV(data_dir, split=None, normalize=False)
+    except (OSError, ValueError, KeyError) as exc:
+        raise UsageError(
+            f"--out: cannot read the demo's data in {data_dir} ({exc}); try --regenerate"
+        ) from None
     names = [f"{s}/{i}" for s, i in raw.entries]
 
     # 2. analysis of every image
-    model = None
-    if args.checkpoint:
-        from sdca_models.training.checkpoint import CheckpointError
-        from sdca_models.training.loading import load_model
-
-        try:
-            model, ckpt = load_model(args.checkpoint)
-        except CheckpointError as exc:
-            print(f"sdca demo: {exc}", file=sys.stderr)
-            return 2
-        magnification = float(ckpt["config"].get("loss", {}).get("magnification", 100.0))
-        model.eval()
+    if model is not None:
         norm = CityUHKBEV(data_dir, split=None, normalize=True)
     source = "BEV-Net " + Path(args.checkpoint).name if model is not None else "the annotated feet positions"
     say(f"analysing {len(raw)} images from {source}")
@@ -141,6 +171,7 @@ def _run(args: argparse.Namespace) -> int:
     A.write_json(out / "summary.json", summary.to_dict())
     A.write_json(out / "images.json", [r.to_dict() for r in reports])
     A.write_text(out / "people.csv", A.people_csv(reports))
+    A.write_text(out / "pairs.csv", A.pairs_csv(reports))
     hist = A.save_risk_histogram(summary, out / "risk_histogram.png")
 
     # 3. the evaluation protocol on the same images (Table 1 columns)
@@ -196,8 +227,8 @@ def _run(args: argparse.Namespace) -> int:
         say("")
         say(table)
     say(
-        f"\nwrote {report_md}, summary.json, images.json, people.csv, {hist.name} and {len(pictures)} "
-        f"pictures in {out} ({time.perf_counter() - t0:.1f} s)"
+        f"\nwrote {report_md}, summary.json, images.json, people.csv, pairs.csv, {hist.name} and "
+        f"{len(pictures)} pictures in {out} ({time.perf_counter() - t0:.1f} s)"
     )
     return 0
 
@@ -224,7 +255,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     demo.add_argument("--no-eval", action="store_true", help="skip the evaluation-protocol table")
     demo.add_argument("--height", type=float, default=8.0, help="camera height for the geometry summary (m)")
     demo.add_argument("--pitch", type=float, default=35.0, help="camera pitch for the geometry summary (deg)")
-    demo.add_argument("--image-height", type=int, default=384)
-    demo.add_argument("--image-width", type=int, default=512)
+    demo.add_argument("--image-height", type=int, default=384, help="multiple of 8, at least 32")
+    demo.add_argument("--image-width", type=int, default=512, help="multiple of 8, at least 32")
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(func=_run)

@@ -4,7 +4,37 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+
+from sdca_models.app.cli import (
+    UsageError,
+    check_count,
+    check_device,
+    check_number,
+    check_out_dir,
+    checkpoint_magnification,
+    load_model,
+)
+
+
+def _check_args(args: argparse.Namespace, needs_model: bool) -> None:
+    """Every user mistake named before a model or data set is loaded."""
+    from pathlib import Path
+
+    if needs_model and args.checkpoint is None:
+        what = f"baseline {args.baseline!r}" if args.baseline else "evaluating a model"
+        raise UsageError(f"CHECKPOINT: {what} needs a CHECKPOINT (a file written by sdca train)")
+    if needs_model and not Path(args.checkpoint).is_file():
+        raise UsageError(f"CHECKPOINT: {args.checkpoint}: no such checkpoint file")
+    check_count("--batch-size", args.batch_size, 1, "images per batch")
+    check_count("--max-images", args.max_images, 0, "the number of images to score, 0 for all")
+    check_count("--pictures", args.pictures, 0, "the number of pictures to draw")
+    check_number("--plane-height", args.plane_height, "the head plane in metres", low=0.0, high=10.0)
+    check_number("--sigma", args.sigma, "a Gaussian sigma in BEV pixels", low=0.0, high=1000.0, low_open=True)
+    check_device("--device", args.device)
+    if args.out is not None:
+        check_out_dir("--out", args.out)
+    if not Path(args.data).is_dir():
+        raise UsageError(f"--data: {args.data} is not a folder (expected scene_NNN.h5 files and splits.json)")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -19,30 +49,23 @@ def _run(args: argparse.Namespace) -> int:
         model_predictor,
         write_report,
     )
-    from sdca_models.training.checkpoint import CheckpointError
     from sdca_models.training.config import ConfigError, EvalConfig
 
     needs_model = args.baseline is None or args.baseline in MODEL_BASELINES
-    if needs_model and args.checkpoint is None:
-        what = f"baseline {args.baseline!r}" if args.baseline else "evaluating a model"
-        print(f"sdca evaluate: {what} needs a CHECKPOINT", file=sys.stderr)
-        return 2
-    model, ckpt, magnification = None, None, 100.0
-    if needs_model:
-        from sdca_models.training.loading import load_model
-
-        try:
-            model, ckpt = load_model(args.checkpoint, device=args.device)
-        except CheckpointError as exc:
-            print(f"sdca evaluate: {exc}", file=sys.stderr)
-            return 2
-        magnification = float(ckpt["config"].get("loss", {}).get("magnification", 100.0))
+    _check_args(args, needs_model)
     try:
         cfg = EvalConfig(teacher_forcing=args.teacher_forcing, gt_from=args.gt_from)
         ds = CityUHKBEV(args.data, split=args.split, protocol=args.protocol, split_file=args.split_file)
-    except (ConfigError, OSError, ValueError) as exc:
-        print(f"sdca evaluate: {exc}", file=sys.stderr)
-        return 2
+    except (ConfigError, OSError, ValueError, KeyError) as exc:
+        raise UsageError(f"--data: {exc}") from None
+    if len(ds) == 0:
+        raise UsageError(
+            f"--split: the {args.protocol!r} protocol's part {args.split!r} of {args.data} holds no image"
+        )
+    model, ckpt, magnification = None, None, 100.0
+    if needs_model:
+        model, ckpt = load_model("CHECKPOINT", args.checkpoint, device=args.device)
+        magnification = checkpoint_magnification(ckpt)
     if args.baseline is None:
         name = args.name or f"BEV-Net ({Path(args.checkpoint).name})"
         predictor = model_predictor(model, teacher_forcing=args.teacher_forcing, magnification=magnification)

@@ -1,4 +1,5 @@
-"""``sdca model-info [--preset NAME]``: parameter counts of BEV-Net per branch and component."""
+"""``sdca model-info [--preset NAME] [--ablation NAME]``: parameter counts of BEV-Net per branch and
+component."""
 
 from __future__ import annotations
 
@@ -40,20 +41,29 @@ def parameter_table(net) -> list[tuple[str, int]]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from sdca_models.network.bevnet import BEVNet, bevnet_config
+    from sdca_models.network.bevnet import ABLATIONS, BEVNet, bevnet_config
 
-    overrides = {}
+    overrides: dict[str, object] = {}
     if args.feet_only:
         overrides["use_head"] = False
     if args.head_only:
         overrides["use_feet"] = False
     if args.no_group:
         overrides["group_transform"] = False
+    if args.no_attention:
+        overrides["plane_fusion"] = "mean"
+    from sdca_models.app.cli import UsageError
+
+    if args.feet_only and args.head_only:
+        raise UsageError("--feet-only, --head-only: give one of them (a BEV-Net needs one branch or both)")
+    if args.ablation is not None:
+        if args.ablation not in ABLATIONS:
+            raise UsageError(f"--ablation: expected one of {', '.join(ABLATIONS)}, got {args.ablation!r}")
+        overrides = {**ABLATIONS[args.ablation], **overrides}
     try:
         cfg = bevnet_config(args.preset, **overrides)
     except ValueError as err:
-        print(f"sdca model-info: {err}")
-        return 2
+        raise UsageError(f"--preset: {err}") from None
     net = BEVNet(cfg)
     rows = parameter_table(net)
     if args.json:
@@ -72,6 +82,7 @@ def _run(args: argparse.Namespace) -> int:
     print(
         f"  VGG widths x{cfg.vgg_width:g}, pose backbone {cfg.pose_backbone} (width {cfg.pose_width}), "
         f"head planes {list(cfg.planes)} m"
+        + (f" fused by {cfg.plane_fusion}" if len(cfg.planes) > 1 and cfg.use_head else "")
     )
     width = max(len(r[0]) for r in rows)
     for name, count in rows:
@@ -91,6 +102,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--feet-only", action="store_true", help='ablation "Feet only" (no head branch)')
     p.add_argument("--head-only", action="store_true", help='ablation "Head only" (no feet branch)')
-    p.add_argument("--no-group", action="store_true", help='ablation "No group transf." (one head plane)')
+    p.add_argument(
+        "--no-group", action="store_true", help='ablation "No group transf." (one head plane at 1.75 m)'
+    )
+    p.add_argument(
+        "--no-attention", action="store_true", help="ablation: the head planes' mean instead of attention"
+    )
+    p.add_argument(
+        "--ablation",
+        metavar="NAME",
+        help="a named ablation (feet-only, head-only, no-group-1.5675m, no-group-1.75m, no-attention), "
+        "as in configs/ablations/",
+    )
     p.add_argument("--json", action="store_true", help="print JSON (config and counts) instead of a table")
     p.set_defaults(func=_run)
