@@ -550,3 +550,57 @@ def test_every_public_name_of_the_training_room_is_used():
             if sum(len(word.findall(t)) for t in texts) <= 2:  # the definition and the __all__ entry
                 unused.append(f"{info.name}.{name}")
     assert unused == []
+
+
+# --------------------------------------------------------------------------------------------------
+# A kill between the checkpoint writes of an epoch
+# --------------------------------------------------------------------------------------------------
+
+
+class _Killed(BaseException):
+    """The process dies (not an Exception: nothing may catch it)."""
+
+
+@pytest.mark.slow
+def test_kill_between_best_and_last_keeps_best_consistent(tiny_data, tmp_path, monkeypatch):
+    import sdca_models.training.trainer as tr
+
+    out = tmp_path / "k"
+    d = tiny_config(tiny_data, out)
+    d["data"].update(batch_size=4, hflip=0.0, val_max_images=2)  # 2 steps per epoch, 2 validation images
+    d["stages"] = [{"name": "joint", "epochs": 3}]
+    d["log"]["plot"] = False
+    cfg = config_from_dict(d)
+    scores = {1: 1.0, 2: 0.5, 3: 2.0}  # chamfer by epoch: epoch 2 is the best, epoch 3 does not improve
+    real_validate, real_save = tr.Trainer.validate, tr.atomic_save
+
+    def validate(self, plan):
+        return {**real_validate(self, plan), "chamfer": scores[plan.epoch + 1]}
+
+    writes = []
+
+    def dying_save(state, path):
+        if Path(path).name in ("last.pt", "best.pt") and state["progress"]["epoch"] == 2:
+            writes.append(Path(path).name)
+            if len(writes) == 2:
+                raise _Killed("killed between the two checkpoint writes of epoch 2")
+        return real_save(state, path)
+
+    monkeypatch.setattr(tr.Trainer, "validate", validate)
+    monkeypatch.setattr(tr, "atomic_save", dying_save)
+    with pytest.raises(_Killed):
+        Trainer(cfg).fit()
+    assert sorted(writes) == ["best.pt", "last.pt"]  # epoch 2 improved: both were due
+    monkeypatch.setattr(tr, "atomic_save", real_save)
+    summary = Trainer(cfg, resume=True).fit()
+
+    # best.pt, summary.json and the log describe one model: epoch 2's, the best of the scores above.
+    expected = {"metric": "chamfer", "value": 0.5, "epoch": 2}
+    assert summary["best"] == expected == json.loads((out / "summary.json").read_text())["best"]
+    best = load_checkpoint(out / "best.pt")
+    assert best["progress"]["epoch"] == 2 and best["progress"]["best"] == expected
+    snapshot = load_checkpoint(out / "epoch_0002.pt")["model"]
+    assert all(torch.equal(v, snapshot[k]) for k, v in best["model"].items())
+    rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    flags = [(r["epoch"], r["best"]) for r in rows if r["kind"] == "epoch"]
+    assert flags == [(1, True), (2, True), (3, False)]  # as an uninterrupted run logs them

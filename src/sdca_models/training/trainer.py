@@ -15,9 +15,11 @@ run unless a stage sets ``restart_lr``), batches of 8 images and the train/val p
 
 Checkpoints (:mod:`sdca_models.training.checkpoint`): ``last.pt`` after every epoch (and every
 ``checkpoint.every_steps`` steps, and when a time or step budget stops the run), ``best.pt`` when the
-validation score improves, weights-only ``epoch_NNNN.pt`` snapshots if asked. ``resume=True`` continues
-from ``last.pt`` bit for bit: the model, optimizer, gradient scaler, learning rate, stage, epoch, step,
-position in the epoch's data order (a pure function of seed and epoch, :class:`EpochSampler`), the
+validation score improves, weights-only ``epoch_NNNN.pt`` snapshots if asked. ``best.pt`` is written
+before ``last.pt``, and a resumed run takes the best score from ``best.pt`` itself: a kill between the two
+writes never leaves ``best.pt`` behind the score the run and ``summary.json`` report. ``resume=True``
+continues from ``last.pt`` bit for bit: the model, optimizer, gradient scaler, learning rate, stage, epoch,
+step, position in the epoch's data order (a pure function of seed and epoch, :class:`EpochSampler`), the
 running sums of the epoch's losses and the torch/numpy/python RNG states of every rank are restored, and
 the logs are cut back to the checkpoint. A fresh run refuses an ``out_dir`` that holds a run unless
 ``force=True``, which deletes that run's files first (never other files).
@@ -295,6 +297,29 @@ class Trainer:
                 "dropout streams are reseeded (the data order is unaffected)",
                 stacklevel=3,
             )
+        self._reconcile_best()
+
+    def _reconcile_best(self) -> None:
+        """Make the run's best score the one ``best.pt`` holds.
+
+        ``best.pt`` is written before ``last.pt`` (:meth:`_end_epoch`): a kill between the two leaves
+        ``best.pt`` one epoch ahead of ``last.pt``'s record. The resumed run adopts ``best.pt``'s record,
+        re-runs that epoch and rewrites ``best.pt`` with it (bit for bit the same weights), so ``best.pt``,
+        the log and ``summary.json`` always describe one model. A ``best.pt`` that is missing or
+        unreadable is forgotten with a warning: the next tracked epoch writes a new one.
+        """
+        path = self.out / "best.pt"
+        recorded = self.state["best"]
+        held = None
+        if path.is_file():
+            try:
+                held = load_checkpoint(path)["progress"].get("best")
+            except (CheckpointError, KeyError, AttributeError) as exc:
+                if self.env.is_main:
+                    warnings.warn(f"{path} is not usable ({exc}); a new one is written", stacklevel=4)
+        elif recorded is not None and self.env.is_main:
+            warnings.warn(f"{path} is missing; a new one is written at the next tracked epoch", stacklevel=4)
+        self.state["best"] = dict(held) if isinstance(held, Mapping) else None
 
     # -- checkpoints -------------------------------------------------------------------------------
     def _progress(self) -> dict[str, Any]:
@@ -589,17 +614,22 @@ class Trainer:
         st["epoch"] += 1
         st["step_in_epoch"] = 0
         st["epoch_sums"] = {}
+        # best.pt before last.pt: a kill between the writes leaves best.pt ahead of last.pt, which a
+        # resumed run repairs (_reconcile_best); the other order would leave it behind for good.
         names = ["last.pt"]
         improved = False
         key = cfg.checkpoint.best_metric
         if plan.track_best and key in val and math.isfinite(val[key]):
             best = st["best"]
-            better = best is None or (
-                val[key] < best["value"] if cfg.checkpoint.best_mode == "min" else val[key] > best["value"]
+            lower = cfg.checkpoint.best_mode == "min"
+            better = (
+                best is None
+                or best.get("epoch") == plan.epoch + 1  # this epoch again, resumed after a kill
+                or (val[key] < best["value"] if lower else val[key] > best["value"])
             )
             if better:
                 st["best"] = {"metric": key, "value": float(val[key]), "epoch": plan.epoch + 1}
-                names.append("best.pt")
+                names.insert(0, "best.pt")
                 improved = True
         st["wall_time_s"] = wall()
         record.update(
