@@ -326,10 +326,11 @@ def check_number(
     gt: float | None = None,
     ge: float | None = None,
     odd: bool = False,
+    finite: bool = True,
     what: str | None = None,
 ) -> float:
-    """A Python number argument (not a bool, not a tensor): finite, optionally an integer, ``> gt``,
-    ``>= ge``, odd.
+    """A Python number argument (not a bool, not a tensor): finite (unless ``finite=False``, which still
+    refuses NaN), optionally an integer, ``> gt``, ``>= ge``, odd.
 
     ``what`` is the expectation in words (default: built from the constraints); the message is
     ``"{name} must be {what}, got {value!r}"`` — ``TypeError`` for a wrong type, ``ValueError`` for a wrong
@@ -348,7 +349,7 @@ def check_number(
     kinds = (int,) if integer else (Real,)
     if isinstance(value, bool) or not isinstance(value, kinds) or isinstance(value, Tensor):
         raise TypeError(f"{name} must be {what}, got {value!r}")
-    ok = math.isfinite(value)
+    ok = math.isfinite(value) if finite else not math.isnan(value)
     ok = ok and (gt is None or value > gt) and (ge is None or value >= ge) and (not odd or value % 2 == 1)
     if not ok:
         raise ValueError(f"{name} must be {what}, got {value!r}")
@@ -365,7 +366,8 @@ def check_size(size: object, name: str = "bev_size") -> tuple[int, int]:
         or len(size) != 2
         or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
     ):
-        raise ValueError(f"{name} must be two positive integers (H_B, W_B), got {size!r}")
+        hw = "(H_B, W_B)" if name == "bev_size" else "(H, W)"
+        raise ValueError(f"{name} must be two positive integers {hw}, got {size!r}")
     return int(size[0]), int(size[1])
 
 

@@ -1,5 +1,8 @@
 r"""Homographies between the image, the world ground/head planes and the BEV map (paper §3.3, supplement A).
 
+Equations are cited by their printed number: (1)–(13) in the paper, (S1)–(S7) in its supplement (the
+list is in ``docs/geometry.md``).
+
 Frames (the public contract; ``docs/geometry.md`` has the figures and derivations):
 
 * **World**: origin at the camera's foot on the ground, ``x`` forward along the viewing direction on the
@@ -8,7 +11,7 @@ Frames (the public contract; ``docs/geometry.md`` has the figures and derivation
 * **Image**: ``u`` = column (right), ``v`` = row (down), pixels; integer values are pixel centres
   (``align_corners=True``). Intrinsics ``fu, fv, uc, vc`` are in pixels of the map they refer to.
 * **BEV** of size ``(H_B, W_B)``: pixel ``(u^B, v^B)`` is the ground point
-  ``x = x_c + s (H_B/2 - v^B)``, ``y = y_c + s (W_B/2 - u^B)`` (supplement eq. wTB), with
+  ``x = x_c + s (H_B/2 - v^B)``, ``y = y_c + s (W_B/2 - u^B)`` (supplement eq. S7), with
   ``(x_c, y_c) = (h cot θ, 0)`` the ground point seen at the image centre and ``s`` metres per BEV
   pixel. The BEV grid is always the ground plane's; a plane at height ``h0`` uses ``h' = h - h0`` in
   ``_I H_W`` and the same ``_W T_B`` (paper §4.2).
@@ -23,15 +26,20 @@ are exact and cheap, in the dtype and on the device of the tensor arguments.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import Tensor
 
 from ._checks import (
     ArgLike,
-    bev_size_tuple,
-    camera_tensors,
-    check_camera,
+    PlaneHeightLike,
+    camera_args,
     check_finite,
+    check_number,
+    check_result_finite,
+    check_size,
+    check_value,
     plane_heights_tensor,
 )
 
@@ -66,12 +74,12 @@ def _mat(rows: list[list[Tensor | float]], like: Tensor) -> Tensor:
 
 
 def _scale(h: Tensor, a: Tensor, b: Tensor, fv: Tensor, vc: Tensor, bev_height: int) -> Tensor:
-    # s = (2 vc / H_B) h / (sin θ (vc cos θ + fv sin θ)); H_B = 2 vc is the paper's eq. (bev_scale).
+    # s = (2 vc / H_B) h / (sin θ (vc cos θ + fv sin θ)); H_B = 2 vc is the paper's eq. (2).
     return (2.0 * vc / bev_height) * h / (b * (vc * a + fv * b))
 
 
 def _iHW(hp: Tensor, a: Tensor, b: Tensor, fu: Tensor, fv: Tensor, uc: Tensor, vc: Tensor) -> Tensor:
-    # Supplement eq. (iHW) with h' = h - h0; rows give u, v and the depth along the optical axis.
+    # Supplement eq. (S6) with h' = h - h0; rows give u, v and the depth along the optical axis.
     z = torch.zeros_like(a)
     return _mat(
         [
@@ -124,7 +132,7 @@ def _iHB_primals(
 
 
 def _iHB_entries(a, b, s, c, d, hp, fu, fv, uc, vc, z) -> list[list[Tensor]]:
-    # _I H_B = _I H_W(h') _W T_B (paper eq. iHB), multiplied out. Column 0 vanishes in rows 1 and 2:
+    # _I H_B = _I H_W(h') _W T_B (paper eq. 5), multiplied out. Column 0 vanishes in rows 1 and 2:
     # the image row depends on the BEV row only, and along a BEV row u is affine in u^B.
     return [
         [fu * s, -uc * a * s, uc * a * c - fu * d + uc * hp * b],
@@ -229,32 +237,85 @@ def _iHB_jacobian(
 # Public, checked functions.
 # --------------------------------------------------------------------------------------------------
 
+#: The arguments named when a matrix overflows its dtype.
+_CAMERA_ARGS = "the camera arguments (height, pitch, fu, fv, uc, vc, plane_height)"
 
-def _prepare(
+
+class _PlaneCamera(NamedTuple):
+    """Checked camera tensors ready for the builders: ``_iHB(*cam, bev_size)``, ``_iHW(*cam[1:])``.
+
+    Shapes ``(B,)``, or ``(B, 1)`` against ``(B, M)`` relative heights for a plane-height group.
+    """
+
+    h: Tensor  #: camera height above the ground
+    hp: Tensor  #: h' = h - h0, the height above the plane
+    a: Tensor  #: cos θ
+    b: Tensor  #: sin θ
+    fu: Tensor
+    fv: Tensor
+    uc: Tensor
+    vc: Tensor
+
+
+def _plane_camera(
     height: ArgLike,
     pitch: ArgLike,
-    intrinsics: dict[str, ArgLike],
-    plane_height: object = None,
-):
+    fu: ArgLike,
+    fv: ArgLike,
+    uc: ArgLike,
+    vc: ArgLike,
+    plane_height: PlaneHeightLike,
+    inverse: bool = False,
+) -> _PlaneCamera:
+    """The one setup of every plane homography: check the camera and the plane heights, broadcast them.
+
+    ``inverse``: the caller inverts the plane's homography, so every plane must differ from the camera
+    height.
+    """
     extra = {"plane_height": plane_height} if isinstance(plane_height, Tensor) else None
-    tensors, batch = camera_tensors({"height": height, "pitch": pitch, **intrinsics}, extra)
-    h, th = tensors[0], tensors[1]
-    rest = dict(zip(intrinsics.keys(), tensors[2:], strict=True))
-    check_camera(h, th, **rest)
-    return h, th, rest, batch
-
-
-def _planes(plane_height: object, h: Tensor, batch: int) -> tuple[Tensor, Tensor, bool]:
-    """Return ``(h_cam, h_rel, grouped)`` broadcast for matrix building."""
-    ph, grouped = plane_heights_tensor(plane_height, batch, h.dtype, h.device)
+    named = {"height": height, "pitch": pitch, "fu": fu, "fv": fv, "uc": uc, "vc": vc}
+    c, batch = camera_args(named, extra)
+    ph, grouped = plane_heights_tensor(plane_height, batch, c["height"].dtype, c["height"].device)
     check_finite(plane_height=ph)
+    th = c["pitch"]
+    cam = [c["height"], torch.cos(th), torch.sin(th), c["fu"], c["fv"], c["uc"], c["vc"]]
     if grouped:
-        return h.unsqueeze(-1), h.unsqueeze(-1) - ph, True
-    return h, h - ph[:, 0], False
+        cam = [t.unsqueeze(-1) for t in cam]
+        hp = cam[0] - ph
+    else:
+        hp = cam[0] - ph[:, 0]
+    if inverse:
+        check_rel_height(hp)
+    return _PlaneCamera(cam[0], hp, *cam[1:])
 
 
-def _expand_cam(grouped: bool, *ts: Tensor) -> list[Tensor]:
-    return [t.unsqueeze(-1) if grouped else t for t in ts]
+def _ground_camera(
+    height: ArgLike, pitch: ArgLike, fv: ArgLike, vc: ArgLike
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Checked ``(h, cos θ, sin θ, fv, vc)``, each ``(B,)``: the arguments of ``_scale``, ``_WTB``,
+    ``_BTW``."""
+    c, _ = camera_args({"height": height, "pitch": pitch, "fv": fv, "vc": vc})
+    th = c["pitch"]
+    return c["height"], torch.cos(th), torch.sin(th), c["fv"], c["vc"]
+
+
+def check_rel_height(hp: Tensor) -> None:
+    """Every plane differs from the camera height (``h' = h - h0 ≠ 0``): a plane through the camera centre
+    images to a line, and its homography has no inverse."""
+    check_value(
+        hp != 0,
+        "plane_height must differ from the camera height: the image of a plane through the camera centre "
+        "is a line and has no inverse",
+    )
+
+
+#: The name :mod:`sdca_geom.points` used (kept).
+_check_rel_height = check_rel_height
+
+
+def _finite(H: Tensor) -> Tensor:
+    check_result_finite(H, _CAMERA_ARGS)
+    return H
 
 
 def image_from_world(
@@ -264,9 +325,9 @@ def image_from_world(
     fv: ArgLike,
     uc: ArgLike,
     vc: ArgLike,
-    plane_height: object = 0.0,
+    plane_height: PlaneHeightLike = 0.0,
 ) -> Tensor:
-    r"""Image-from-world homography :math:`{}_I H_W` of a horizontal plane (supplement eq. iHW).
+    r"""Image-from-world homography :math:`{}_I H_W` of a horizontal plane (supplement eq. S6).
 
     .. math::
         {}_I H_W = \begin{bmatrix} u_c\alpha & -f_u & u_c h'\beta \\
@@ -282,7 +343,7 @@ def image_from_world(
         fu: horizontal focal length, pixels, ``> 0``.
         fv: vertical focal length, pixels, ``> 0``.
         uc: principal point column, pixels (the paper uses ``W / 2``).
-        vc: principal point row, pixels (the paper uses ``H / 2``).
+        vc: principal point row, pixels, ``> 0`` (the paper uses ``H / 2``).
         plane_height: plane height ``h0`` in metres: a scalar, an ``(M,)`` group shared by the batch, or
             ``(B, M)``. Planes above the camera (``h' ≤ 0``) are allowed: the matrix is finite and no point
             of the plane lies in front of the camera with ``h' = 0``.
@@ -292,19 +353,19 @@ def image_from_world(
 
     Raises:
         TypeError: integer tensors, mixed floating dtypes.
-        ValueError: shapes that do not broadcast to ``(B,)``, mixed devices, values outside the domain.
+        ValueError: shapes that do not broadcast to ``(B,)``, mixed devices, values outside the domain, a
+            matrix that overflows the dtype.
 
     Example:
-        >>> H = image_from_world(10.0, 0.5, 400.0, 450.0, 256.0, 192.0)
+        >>> import math
+        >>> H = image_from_world(torch.tensor([10.0], dtype=torch.float64), 0.5, 400.0, 450.0, 256.0, 192.0)
         >>> H.shape
         torch.Size([1, 3, 3])
+        >>> H[0, 2].tolist() == [math.cos(0.5), 0.0, 10.0 * math.sin(0.5)]  # (α, 0, h β): the depth row
+        True
     """
-    h, th, k, batch = _prepare(height, pitch, {"fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height)
-    _, hp, grouped = _planes(plane_height, h, batch)
-    a, b, fu_, fv_, uc_, vc_ = _expand_cam(
-        grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"]
-    )
-    return _iHW(hp, a, b, fu_, fv_, uc_, vc_)
+    cam = _plane_camera(height, pitch, fu, fv, uc, vc, plane_height)
+    return _finite(_iHW(*cam[1:]))
 
 
 def world_from_image(
@@ -314,33 +375,26 @@ def world_from_image(
     fv: ArgLike,
     uc: ArgLike,
     vc: ArgLike,
-    plane_height: object = 0.0,
+    plane_height: PlaneHeightLike = 0.0,
 ) -> Tensor:
     r"""World-from-image homography :math:`{}_W H_I = {}_I H_W^{-1}` of a horizontal plane, in closed form.
 
-    The exact inverse (not up to scale): for an image point the third coordinate is ``1 / depth``, so a
-    positive value means the pixel's ray meets the plane in front of the camera.
+    The exact inverse (not up to scale) of supplement eq. (S6): for an image point the third coordinate is
+    ``1 / depth``, so a positive value means the pixel's ray meets the plane in front of the camera.
 
     Args: as :func:`image_from_world`; every plane must differ from the camera height (``h' ≠ 0``).
 
     Returns:
         ``(B, 3, 3)`` or ``(B, M, 3, 3)``.
+
+    Example:
+        >>> args = (10.0, 0.5, 400.0, 450.0, 256.0, 192.0)
+        >>> eye = world_from_image(*args) @ image_from_world(*args)
+        >>> torch.allclose(eye, torch.eye(3), atol=1e-5)
+        True
     """
-    h, th, k, batch = _prepare(height, pitch, {"fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height)
-    _, hp, grouped = _planes(plane_height, h, batch)
-    _check_rel_height(hp)
-    a, b, fu_, fv_, uc_, vc_ = _expand_cam(
-        grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"]
-    )
-    return _WHI(hp, a, b, fu_, fv_, uc_, vc_)
-
-
-def _check_rel_height(hp: Tensor) -> None:
-    if not bool((hp != 0).all()):
-        raise ValueError(
-            "plane_height must differ from the camera height: the image of a plane through the camera centre "
-            "is a line and has no inverse"
-        )
+    cam = _plane_camera(height, pitch, fu, fv, uc, vc, plane_height, inverse=True)
+    return _finite(_WHI(*cam[1:]))
 
 
 def bev_center(height: ArgLike, pitch: ArgLike) -> Tensor:
@@ -352,15 +406,19 @@ def bev_center(height: ArgLike, pitch: ArgLike) -> Tensor:
 
     Returns:
         ``(B, 2)``.
+
+    Example:
+        >>> import math
+        >>> bev_center(10.0, math.pi / 4)
+        tensor([[10.,  0.]])
     """
-    (h, th), _ = camera_tensors({"height": height, "pitch": pitch})
-    check_camera(h, th)
-    xc = h * torch.cos(th) / torch.sin(th)
-    return torch.stack([xc, torch.zeros_like(xc)], dim=-1)
+    c, _ = camera_args({"height": height, "pitch": pitch})
+    xc = c["height"] * torch.cos(c["pitch"]) / torch.sin(c["pitch"])
+    return _finite(torch.stack([xc, torch.zeros_like(xc)], dim=-1))
 
 
 def bev_scale(height: ArgLike, pitch: ArgLike, fv: ArgLike, vc: ArgLike, bev_height: int) -> Tensor:
-    r"""Metres per BEV pixel (paper eq. bev_scale, generalised to any BEV height).
+    r"""Metres per BEV pixel (paper eq. 2, generalised to any BEV height).
 
     .. math:: s = \frac{2 v_c}{H_B}\, \frac{h}{\beta (v_c \alpha + f_v \beta)}
 
@@ -369,22 +427,26 @@ def bev_scale(height: ArgLike, pitch: ArgLike, fv: ArgLike, vc: ArgLike, bev_hei
     is the paper's :math:`s = h / [\beta(v_c\alpha + f_v\beta)]` (derivation in ``docs/geometry.md``).
 
     Args:
-        height: camera height, metres. pitch: radians. fv, vc: pixels.
+        height: camera height, metres. pitch: radians. fv, vc: pixels, ``> 0``.
         bev_height: ``H_B``, the BEV map's number of rows.
 
     Returns:
-        ``(B,)`` metres per BEV pixel.
+        ``(B,)`` metres per BEV pixel, ``> 0``.
+
+    Example:
+        >>> import math
+        >>> bev_scale(10.0, math.pi / 2, 400.0, 192.0, 384)  # nadir: s = h / fv
+        tensor([0.0250])
     """
-    h, th, k, _ = _prepare(height, pitch, {"fv": fv, "vc": vc})
-    if not isinstance(bev_height, int) or isinstance(bev_height, bool) or bev_height <= 0:
-        raise ValueError(f"bev_height must be a positive integer, got {bev_height!r}")
-    return _scale(h, torch.cos(th), torch.sin(th), k["fv"], k["vc"], bev_height)
+    cam = _ground_camera(height, pitch, fv, vc)
+    bev_height = check_number(bev_height, "bev_height", integer=True, gt=0, what="a positive integer")
+    return _finite(_scale(*cam, bev_height))
 
 
 def world_from_bev(
     height: ArgLike, pitch: ArgLike, fv: ArgLike, vc: ArgLike, bev_size: tuple[int, int]
 ) -> Tensor:
-    r"""World-from-BEV transform :math:`{}_W T_B` (supplement eq. wTB), ground plane, metres.
+    r"""World-from-BEV transform :math:`{}_W T_B` (supplement eq. S7), ground plane, metres.
 
     .. math:: {}_W T_B = \begin{bmatrix} 0 & -s & x_c + s H_B/2 \\ -s & 0 & y_c + s W_B/2 \\ 0 & 0 & 1
         \end{bmatrix}
@@ -396,22 +458,20 @@ def world_from_bev(
     Returns:
         ``(B, 3, 3)``.
     """
-    h, th, k, _ = _prepare(height, pitch, {"fv": fv, "vc": vc})
-    return _WTB(h, torch.cos(th), torch.sin(th), k["fv"], k["vc"], bev_size_tuple(bev_size))
+    return _finite(_WTB(*_ground_camera(height, pitch, fv, vc), check_size(bev_size)))
 
 
 def bev_from_world(
     height: ArgLike, pitch: ArgLike, fv: ArgLike, vc: ArgLike, bev_size: tuple[int, int]
 ) -> Tensor:
-    r"""BEV-from-world transform :math:`{}_B T_W = {}_W T_B^{-1}`, closed form.
+    r"""BEV-from-world transform :math:`{}_B T_W = {}_W T_B^{-1}` (inverse of supplement eq. S7), closed form.
 
     ``u^B = W_B/2 - (y - y_c)/s``, ``v^B = H_B/2 - (x - x_c)/s``.
 
     Returns:
         ``(B, 3, 3)``.
     """
-    h, th, k, _ = _prepare(height, pitch, {"fv": fv, "vc": vc})
-    return _BTW(h, torch.cos(th), torch.sin(th), k["fv"], k["vc"], bev_size_tuple(bev_size))
+    return _finite(_BTW(*_ground_camera(height, pitch, fv, vc), check_size(bev_size)))
 
 
 def image_from_bev(
@@ -422,13 +482,13 @@ def image_from_bev(
     uc: ArgLike,
     vc: ArgLike,
     bev_size: tuple[int, int],
-    plane_height: object = 0.0,
+    plane_height: PlaneHeightLike = 0.0,
 ) -> Tensor:
-    r"""Image-from-BEV homography :math:`{}_I H_B = {}_I H_W(h - h_0)\,{}_W T_B(h)` (paper eq. iHB, 5).
+    r"""Image-from-BEV homography :math:`{}_I H_B = {}_I H_W(h - h_0)\,{}_W T_B(h)` (paper eq. 5).
 
     Maps BEV pixels ``(u^B, v^B, 1)`` to homogeneous image pixels of the point at height ``h0`` above
     the BEV pixel's ground point; the third coordinate is that point's depth (``> 0``: in front). This
-    is the sampling grid of the BEV-Transform (paper eq. grid_transform). Multiplied out,
+    is the sampling grid of the BEV-Transform (paper eq. 9). Multiplied out,
 
     .. math::
         {}_I H_B = \begin{bmatrix} f_u s & -u_c\alpha s & u_c\alpha c - f_u d + u_c h'\beta \\
@@ -442,7 +502,7 @@ def image_from_bev(
         height: camera height ``h``, metres, ``(B,)`` or scalar, ``> 0``.
         pitch: ``θ`` below the horizon, radians, in ``[1e-3, π/2]``.
         fu, fv: focal lengths, pixels of the image map, ``> 0``.
-        uc, vc: principal point, pixels of the image map.
+        uc, vc: principal point, pixels of the image map, ``vc > 0``.
         bev_size: ``(H_B, W_B)``; the scale ``s`` follows from ``H_B`` (:func:`bev_scale`).
         plane_height: ``h0``, metres: scalar, ``(M,)`` group or ``(B, M)``. Head planes use
             ``h' = h - h0`` in ``_I H_W`` and the ground plane's ``_W T_B``.
@@ -454,14 +514,12 @@ def image_from_bev(
         >>> H = image_from_bev(10.0, 0.5, 400.0, 450.0, 256.0, 192.0, (384, 512), [0.0, 1.75])
         >>> H.shape
         torch.Size([1, 2, 3, 3])
+        >>> centre = H[0, 0] @ torch.tensor([256.0, 192.0, 1.0])  # the BEV centre ...
+        >>> [round(float(x), 3) for x in centre[:2] / centre[2]]  # ... sees the image centre
+        [256.0, 192.0]
     """
-    h, th, k, batch = _prepare(height, pitch, {"fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height)
-    size = bev_size_tuple(bev_size)
-    hc, hp, grouped = _planes(plane_height, h, batch)
-    a, b, fu_, fv_, uc_, vc_ = _expand_cam(
-        grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"]
-    )
-    return _iHB(hc, hp, a, b, fu_, fv_, uc_, vc_, size)
+    cam = _plane_camera(height, pitch, fu, fv, uc, vc, plane_height)
+    return _finite(_iHB(*cam, check_size(bev_size)))
 
 
 def bev_from_image(
@@ -472,9 +530,10 @@ def bev_from_image(
     uc: ArgLike,
     vc: ArgLike,
     bev_size: tuple[int, int],
-    plane_height: object = 0.0,
+    plane_height: PlaneHeightLike = 0.0,
 ) -> Tensor:
-    r"""BEV-from-image homography :math:`{}_B H_I = {}_I H_B^{-1}`, closed form (block inverse).
+    r"""BEV-from-image homography :math:`{}_B H_I = {}_I H_B^{-1}` (inverse of paper eq. 5), closed form
+    (block inverse).
 
     The exact inverse: the third coordinate of a mapped image point is ``1 / depth``. The paper maps
     annotated feet ``q`` to the BEV with it (§3.3, :math:`{}_I H_B^{-1} q`).
@@ -484,14 +543,8 @@ def bev_from_image(
     Returns:
         ``(B, 3, 3)`` or ``(B, M, 3, 3)``.
     """
-    h, th, k, batch = _prepare(height, pitch, {"fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height)
-    size = bev_size_tuple(bev_size)
-    hc, hp, grouped = _planes(plane_height, h, batch)
-    _check_rel_height(hp)
-    a, b, fu_, fv_, uc_, vc_ = _expand_cam(
-        grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"]
-    )
-    return _BHI(hc, hp, a, b, fu_, fv_, uc_, vc_, size)
+    cam = _plane_camera(height, pitch, fu, fv, uc, vc, plane_height, inverse=True)
+    return _finite(_BHI(*cam, check_size(bev_size)))
 
 
 def image_from_bev_jacobian(
@@ -502,9 +555,10 @@ def image_from_bev_jacobian(
     uc: ArgLike,
     vc: ArgLike,
     bev_size: tuple[int, int],
-    plane_height: object = 0.0,
+    plane_height: PlaneHeightLike = 0.0,
 ) -> tuple[Tensor, Tensor]:
-    r"""Closed-form derivatives of :math:`{}_I H_B` with respect to the camera height and pitch.
+    r"""Closed-form derivatives of :math:`{}_I H_B` (paper eq. 5) with respect to the camera height and
+    pitch.
 
     Every entry of :math:`{}_I H_B` is linear in ``h`` (``s``, ``x_c`` and ``h' = h - h0`` all are), and
     the pitch enters through ``α = cos θ``, ``β = sin θ``, ``s ∝ 1/(β(v_cα + f_vβ))`` and
@@ -516,10 +570,6 @@ def image_from_bev_jacobian(
     Returns:
         ``(dH/dh, dH/dθ)``, each ``(B, 3, 3)`` or ``(B, M, 3, 3)``; units 1/m and 1/rad of the entries.
     """
-    h, th, k, batch = _prepare(height, pitch, {"fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height)
-    size = bev_size_tuple(bev_size)
-    hc, hp, grouped = _planes(plane_height, h, batch)
-    a, b, fu_, fv_, uc_, vc_ = _expand_cam(
-        grouped, torch.cos(th), torch.sin(th), k["fu"], k["fv"], k["uc"], k["vc"]
-    )
-    return _iHB_jacobian(hc, hp, a, b, fu_, fv_, uc_, vc_, size)
+    cam = _plane_camera(height, pitch, fu, fv, uc, vc, plane_height)
+    d_height, d_pitch = _iHB_jacobian(*cam, check_size(bev_size))
+    return _finite(d_height), _finite(d_pitch)

@@ -18,7 +18,7 @@ from kornia.geometry.linalg import transform_points
 from torch import Tensor
 
 from . import homography as _h
-from ._checks import ArgLike, bev_size_tuple, camera_tensors, check_camera, check_finite
+from ._checks import ArgLike, camera_args, check_finite, check_number, check_size, check_tensor
 
 __all__ = [
     "bev_to_image",
@@ -30,65 +30,81 @@ __all__ = [
 ]
 
 
-def _prepare_points(points: Tensor, named: dict[str, ArgLike], plane_height: object = None):
-    if not isinstance(points, Tensor):
-        raise TypeError(f"points must be a tensor of shape (B, N, 2), got {type(points).__name__}")
-    if points.dim() != 3 or points.shape[-1] != 2:
-        raise ValueError(f"points must have shape (B, N, 2), got {tuple(points.shape)}")
+def _check_points(points: Tensor, extra: dict[str, object] | None = None) -> dict[str, int]:
+    check_tensor(points, "points", ["B", "N", "2"], dtype="floating")
+    return {"B": points.shape[0], "N": points.shape[1]}
+
+
+def _point_planes(plane_height: float | Tensor, B: int, N: int, like: Tensor) -> Tensor:
+    """``plane_height`` as ``(B, N)``: one plane for all points, or each point its own."""
+    if isinstance(plane_height, Tensor):
+        if not plane_height.is_floating_point():
+            raise TypeError(f"plane_height must be a floating-point tensor, got dtype {plane_height.dtype}")
+        if plane_height.dim() == 0:
+            ph = plane_height.reshape(1, 1).expand(B, N)
+        elif tuple(plane_height.shape) == (B, N):
+            ph = plane_height
+        else:
+            raise ValueError(
+                f"plane_height must be a scalar or one height per point, shape (B, N) = {(B, N)}, "
+                f"got {tuple(plane_height.shape)}"
+            )
+    else:
+        value = check_number(plane_height, "plane_height", what="a number or a (B, N) tensor")
+        ph = like.new_full((B, N), value)
+    check_finite(plane_height=ph)
+    return ph
+
+
+def _points_and_camera(
+    points: Tensor,
+    height: ArgLike,
+    pitch: ArgLike,
+    fu: ArgLike,
+    fv: ArgLike,
+    uc: ArgLike,
+    vc: ArgLike,
+    plane_height: float | Tensor,
+    inverse: bool = False,
+) -> tuple[Tensor, _h._PlaneCamera]:
+    """The one setup of the plane point maps: checked points and a camera broadcast to ``(B, N)`` points,
+    each on its plane. ``inverse``: the map inverts the plane's homography (``h' ≠ 0`` required)."""
+    dims = _check_points(points)
+    B, N = dims["B"], dims["N"]
     extra: dict[str, object] = {"points": points}
     if isinstance(plane_height, Tensor):
         extra["plane_height"] = plane_height
-    tensors, batch = camera_tensors(named, extra)
-    B, N = points.shape[0], points.shape[1]
-    if batch not in (1, B):
-        raise ValueError(f"points have batch size {B} but the camera arguments have {batch}")
-    tensors = [t.expand(B) for t in tensors]
-    cam = dict(zip(named.keys(), tensors, strict=True))
-    check_camera(
-        cam["height"], cam["pitch"], **{k: v for k, v in cam.items() if k not in ("height", "pitch")}
-    )
-    ph = None
-    if plane_height is not None:
-        dtype, device = tensors[0].dtype, tensors[0].device
-        if isinstance(plane_height, Tensor):
-            if not plane_height.is_floating_point():
-                raise TypeError(
-                    f"plane_height must be a floating-point tensor, got dtype {plane_height.dtype}"
-                )
-            if plane_height.dim() == 0:
-                ph = plane_height.reshape(1, 1).expand(B, N)
-            elif tuple(plane_height.shape) == (B, N):
-                ph = plane_height
-            else:
-                raise ValueError(
-                    f"plane_height must be a scalar or one height per point, shape (B, N) = {(B, N)}, "
-                    f"got {tuple(plane_height.shape)}"
-                )
-        elif isinstance(plane_height, int | float) and not isinstance(plane_height, bool):
-            ph = torch.full((B, N), float(plane_height), dtype=dtype, device=device)
-        else:
-            raise TypeError(
-                f"plane_height must be a number or a (B, N) tensor, got {type(plane_height).__name__}"
-            )
-        check_finite(plane_height=ph)
-    return points.to(tensors[0].dtype), cam, ph
+    named = {"height": height, "pitch": pitch, "fu": fu, "fv": fv, "uc": uc, "vc": vc}
+    c, _ = camera_args(named, extra, batch=B)
+    ph = _point_planes(plane_height, B, N, c["height"])
+    th = c["pitch"]
+    cam = [
+        t.unsqueeze(-1).expand_as(ph)
+        for t in (c["height"], torch.cos(th), torch.sin(th), c["fu"], c["fv"], c["uc"], c["vc"])
+    ]
+    hp = cam[0] - ph
+    if inverse:
+        _h.check_rel_height(hp)
+    return points, _h._PlaneCamera(cam[0], hp, *cam[1:])
+
+
+def _ground_points(
+    points: Tensor, height: ArgLike, pitch: ArgLike, fv: ArgLike, vc: ArgLike
+) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+    """Checked ground-plane points and ``(h, cos θ, sin θ, fv, vc)`` broadcast to their batch ``(B,)``."""
+    B = _check_points(points)["B"]
+    named = {"height": height, "pitch": pitch, "fv": fv, "vc": vc}
+    c, _ = camera_args(named, {"points": points}, batch=B)
+    th = c["pitch"]
+    return points, (c["height"], torch.cos(th), torch.sin(th), c["fv"], c["vc"])
 
 
 def _apply(H: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
-    """Apply ``(B, 3, 3)`` or per-point ``(B, N, 3, 3)`` homographies; return ``(points, w)``."""
-    if H.dim() == 4:
-        out = transform_points(H, points.unsqueeze(-2)).squeeze(-2)
-        w = (H[..., 2, :2] * points).sum(-1) + H[..., 2, 2]
-    else:
-        out = transform_points(H, points)
-        w = points @ H[:, 2, :2].unsqueeze(-1)
-        w = w.squeeze(-1) + H[:, 2, 2:3]
-    return out, w
-
-
-def _cam_for(ph: Tensor, *ts: Tensor) -> list[Tensor]:
-    # Broadcast (B,) camera values against per-point (B, N) plane heights.
-    return [t.unsqueeze(-1).expand_as(ph) for t in ts]
+    """Apply per-point ``(B, N, 3, 3)`` homographies; return ``(points, in_front)`` (``w > 0``)."""
+    H = _h._finite(H)
+    out = transform_points(H, points.unsqueeze(-2)).squeeze(-2)
+    w = (H[..., 2, :2] * points).sum(-1) + H[..., 2, 2]
+    return out, w > 0
 
 
 def world_to_image(
@@ -101,7 +117,7 @@ def world_to_image(
     vc: ArgLike,
     plane_height: float | Tensor = 0.0,
 ) -> tuple[Tensor, Tensor]:
-    r"""Project world points ``(x, y)`` on the plane ``z = plane_height`` to image pixels (eq. iHW).
+    r"""Project world points ``(x, y)`` on the plane ``z = plane_height`` to image pixels (supplement eq. S6).
 
     Args:
         points: ``(B, N, 2)`` world ``(x, y)`` in metres.
@@ -112,13 +128,8 @@ def world_to_image(
         ``(uv, in_front)``: ``(B, N, 2)`` pixels and ``(B, N)`` bool, True where the point's depth is
         positive.
     """
-    pts, c, ph = _prepare_points(
-        points, {"height": height, "pitch": pitch, "fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height
-    )
-    h, th, fu_, fv_, uc_, vc_ = _cam_for(ph, c["height"], c["pitch"], c["fu"], c["fv"], c["uc"], c["vc"])
-    H = _h._iHW(h - ph, torch.cos(th), torch.sin(th), fu_, fv_, uc_, vc_)
-    uv, w = _apply(H, pts)
-    return uv, w > 0
+    pts, cam = _points_and_camera(points, height, pitch, fu, fv, uc, vc, plane_height)
+    return _apply(_h._iHW(*cam[1:]), pts)
 
 
 def image_to_world(
@@ -131,7 +142,7 @@ def image_to_world(
     vc: ArgLike,
     plane_height: float | Tensor = 0.0,
 ) -> tuple[Tensor, Tensor]:
-    r"""Back-project image pixels onto the plane ``z = plane_height`` (inverse of eq. iHW).
+    r"""Back-project image pixels onto the plane ``z = plane_height`` (inverse of supplement eq. S6).
 
     Args:
         points: ``(B, N, 2)`` image ``(u, v)`` pixels.
@@ -141,42 +152,34 @@ def image_to_world(
         ``(xy, in_front)``: ``(B, N, 2)`` world metres and ``(B, N)`` bool, True where the pixel's ray
         meets the plane in front of the camera (for the ground: pixels below the horizon).
     """
-    pts, c, ph = _prepare_points(
-        points, {"height": height, "pitch": pitch, "fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height
-    )
-    h, th, fu_, fv_, uc_, vc_ = _cam_for(ph, c["height"], c["pitch"], c["fu"], c["fv"], c["uc"], c["vc"])
-    _h._check_rel_height(h - ph)
-    H = _h._WHI(h - ph, torch.cos(th), torch.sin(th), fu_, fv_, uc_, vc_)
-    xy, w = _apply(H, pts)
-    return xy, w > 0
+    pts, cam = _points_and_camera(points, height, pitch, fu, fv, uc, vc, plane_height, inverse=True)
+    return _apply(_h._WHI(*cam[1:]), pts)
 
 
 def world_to_bev(
     points: Tensor, height: ArgLike, pitch: ArgLike, fv: ArgLike, vc: ArgLike, bev_size: tuple[int, int]
 ) -> Tensor:
-    r"""Ground-plane world points ``(x, y)`` metres → BEV pixels ``(u^B, v^B)`` (inverse of eq. wTB).
+    r"""Ground-plane world points ``(x, y)`` metres → BEV pixels ``(u^B, v^B)`` (inverse of supplement eq.
+    S7).
 
     Returns:
         ``(B, N, 2)``.
     """
-    pts, c, _ = _prepare_points(points, {"height": height, "pitch": pitch, "fv": fv, "vc": vc})
-    th = c["pitch"]
-    H = _h._BTW(c["height"], torch.cos(th), torch.sin(th), c["fv"], c["vc"], bev_size_tuple(bev_size))
-    return transform_points(H, pts)
+    pts, cam = _ground_points(points, height, pitch, fv, vc)
+    return transform_points(_h._finite(_h._BTW(*cam, check_size(bev_size))), pts)
 
 
 def bev_to_world(
     points: Tensor, height: ArgLike, pitch: ArgLike, fv: ArgLike, vc: ArgLike, bev_size: tuple[int, int]
 ) -> Tensor:
-    r"""BEV pixels ``(u^B, v^B)`` → ground-plane world points ``(x, y)`` in metres (eq. wTB, BEVh).
+    r"""BEV pixels ``(u^B, v^B)`` → ground-plane world points ``(x, y)`` in metres (supplement eq. S7, paper
+    eq. 3).
 
     Returns:
         ``(B, N, 2)``.
     """
-    pts, c, _ = _prepare_points(points, {"height": height, "pitch": pitch, "fv": fv, "vc": vc})
-    th = c["pitch"]
-    H = _h._WTB(c["height"], torch.cos(th), torch.sin(th), c["fv"], c["vc"], bev_size_tuple(bev_size))
-    return transform_points(H, pts)
+    pts, cam = _ground_points(points, height, pitch, fv, vc)
+    return transform_points(_h._finite(_h._WTB(*cam, check_size(bev_size))), pts)
 
 
 def bev_to_image(
@@ -190,18 +193,13 @@ def bev_to_image(
     bev_size: tuple[int, int],
     plane_height: float | Tensor = 0.0,
 ) -> tuple[Tensor, Tensor]:
-    r"""BEV pixels → image pixels of the point ``plane_height`` above their ground point (eq. iHB).
+    r"""BEV pixels → image pixels of the point ``plane_height`` above their ground point (paper eq. 5).
 
     Returns:
         ``(uv, in_front)``: ``(B, N, 2)`` and ``(B, N)`` bool.
     """
-    pts, c, ph = _prepare_points(
-        points, {"height": height, "pitch": pitch, "fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height
-    )
-    h, th, fu_, fv_, uc_, vc_ = _cam_for(ph, c["height"], c["pitch"], c["fu"], c["fv"], c["uc"], c["vc"])
-    H = _h._iHB(h, h - ph, torch.cos(th), torch.sin(th), fu_, fv_, uc_, vc_, bev_size_tuple(bev_size))
-    uv, w = _apply(H, pts)
-    return uv, w > 0
+    pts, cam = _points_and_camera(points, height, pitch, fu, fv, uc, vc, plane_height)
+    return _apply(_h._iHB(*cam, check_size(bev_size)), pts)
 
 
 def image_to_bev(
@@ -223,11 +221,5 @@ def image_to_bev(
     Returns:
         ``(uvB, in_front)``: ``(B, N, 2)`` and ``(B, N)`` bool.
     """
-    pts, c, ph = _prepare_points(
-        points, {"height": height, "pitch": pitch, "fu": fu, "fv": fv, "uc": uc, "vc": vc}, plane_height
-    )
-    h, th, fu_, fv_, uc_, vc_ = _cam_for(ph, c["height"], c["pitch"], c["fu"], c["fv"], c["uc"], c["vc"])
-    _h._check_rel_height(h - ph)
-    H = _h._BHI(h, h - ph, torch.cos(th), torch.sin(th), fu_, fv_, uc_, vc_, bev_size_tuple(bev_size))
-    uvb, w = _apply(H, pts)
-    return uvb, w > 0
+    pts, cam = _points_and_camera(points, height, pitch, fu, fv, uc, vc, plane_height, inverse=True)
+    return _apply(_h._BHI(*cam, check_size(bev_size)), pts)

@@ -64,5 +64,5 @@ def test_create_checks_domain():
 
 def test_help_reads_well():
     doc = g.image_from_bev.__doc__
-    for needed in ("(B, 3, 3)", "(B, M, 3, 3)", "eq. iHB", "metres", "radians", "pixels"):
+    for needed in ("(B, 3, 3)", "(B, M, 3, 3)", "eq. 5", "metres", "radians", "pixels"):
         assert needed in doc

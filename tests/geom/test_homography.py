@@ -423,3 +423,35 @@ def test_internal_builders_broadcast():
     one = torch.ones((), dtype=torch.float64)
     out = H_._iHB(h, hp, a, b, 400 * one, 400 * one, 256 * one, 192 * one, (48, 64))
     assert out.shape == (2, 3, 3, 3)
+
+
+class TestIssue17:
+    """Defects found by review (issue 17), each failing before its fix."""
+
+    @pytest.mark.parametrize("vc", [-6.0, 0.0])
+    def test_vc_must_be_positive_everywhere(self, vc):
+        # bev_scale(vc=-6) returned a positive scale where bev_warp raises: one rule, vc > 0.
+        with pytest.raises(ValueError, match="vc must be > 0"):
+            g.bev_scale(5.0, 0.5, 400.0, vc, 48)
+        with pytest.raises(ValueError, match="vc must be > 0"):
+            g.image_from_bev(5.0, 0.5, 400.0, 400.0, 256.0, vc, (48, 64))
+        with pytest.raises(ValueError, match="vc must be > 0"):
+            g.GroundCamera.create(5.0, 0.5, 400.0, 400.0, 256.0, vc)
+        with pytest.raises(ValueError, match="vc must be > 0"):
+            g.bev_warp(torch.zeros(1, 1, 8, 8), 5.0, 0.5, 400.0, 400.0, 256.0, vc)
+
+    def test_overflowing_float32_inputs_are_refused(self):
+        # float32 height 1e38 gave a non-finite matrix silently.
+        h = torch.tensor([1e38], dtype=torch.float32)
+        for call in (
+            lambda: g.image_from_bev(h, 0.5, 400.0, 400.0, 256.0, 192.0, (48, 64)),
+            lambda: g.image_from_world(h, 0.5, 400.0, 400.0, 256.0, 192.0),
+            lambda: g.bev_scale(h, 0.5, 400.0, 192.0, 48),
+            lambda: g.bev_center(h, 0.001),
+        ):
+            with pytest.raises(
+                ValueError, match=r"the camera arguments .* give a non-finite result in torch"
+            ):
+                call()
+        # the same camera in float64 is representable
+        assert torch.isfinite(g.image_from_bev(h.double(), 0.5, 400.0, 400.0, 256.0, 192.0, (48, 64))).all()
