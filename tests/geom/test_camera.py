@@ -66,3 +66,43 @@ def test_help_reads_well():
     doc = g.image_from_bev.__doc__
     for needed in ("(B, 3, 3)", "(B, M, 3, 3)", "eq. 5", "metres", "radians", "pixels"):
         assert needed in doc
+
+
+class TestIssue17:
+    """Defects found by review (issue 17), each failing before its fix."""
+
+    def test_equality_of_batches_is_an_exact_bool(self):
+        # The dataclass's generated __eq__ compared (B,) tensors with == and raised for B > 1.
+        a = g.GroundCamera.create([5.0, 8.0], [0.3, 0.9], 400.0, 410.0, 256.0, 192.0)
+        b = g.GroundCamera.create([5.0, 8.0], [0.3, 0.9], 400.0, 410.0, 256.0, 192.0)
+        assert (a == b) is True and (a != b) is False
+        assert (a == a.with_pose(torch.tensor([5.0, 8.5]), a.pitch)) is False  # one value differs
+        assert (a == a.to(F64)) is False  # another dtype
+        assert (a == a[0]) is False  # another batch size
+        assert (a == "camera") is False
+        with pytest.raises(TypeError, match="unhashable"):
+            hash(a)
+
+    @pytest.mark.parametrize("index", [2, 5, -3])
+    def test_integer_index_out_of_range(self, index):
+        cam = g.GroundCamera.create([5.0, 8.0], [0.3, 0.9], 400.0, 410.0, 256.0, 192.0)
+        with pytest.raises(IndexError, match=f"camera index {index} is out of range for a batch of 2"):
+            cam[index]
+        assert cam[-2].height.tolist() == [5.0] and cam[1].height.tolist() == [8.0]
+
+    @pytest.mark.parametrize("fov", [(0, 0), (57.7, 0.0), (180.0, 44.6), (-10.0, 44.6), (math.nan, 44.6)])
+    def test_field_of_view_outside_0_180_is_refused(self, fov):
+        with pytest.raises(ValueError, match=r"^fov_deg must be two angles .* in \(0, 180\) degrees"):
+            g.GroundCamera.from_fov(5.0, 0.5, (384, 512), fov)
+        with pytest.raises(ValueError, match=r"fov_deg must be an angle in \(0, 180\) degrees"):
+            g.focal_from_fov(512, fov[1] if fov[0] == 57.7 else fov[0])
+
+    def test_field_of_view_shape_and_size(self):
+        with pytest.raises(ValueError, match="fov_deg must be two angles"):
+            g.GroundCamera.from_fov(5.0, 0.5, (384, 512), (57.7,))
+        with pytest.raises(ValueError, match=r"image_size must be two positive integers \(H, W\)"):
+            g.GroundCamera.from_fov(5.0, 0.5, (0, 512))
+        with pytest.raises(ValueError, match="size must be a positive number of pixels"):
+            g.focal_from_fov(0, 50.0)
+        # the reference value: a 90° field of view is twice the focal length across
+        assert g.focal_from_fov(512, 90.0) == pytest.approx(256.0, rel=1e-15)
