@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ._checks import bev_size_tuple
+from ._checks import check_number, check_shape, check_size, check_tensor, check_value
 from .camera import GroundCamera
 
 __all__ = ["BEVPoints", "bev_points", "heatmap_peaks", "render_bev_map", "render_heatmap"]
@@ -30,10 +30,6 @@ __all__ = ["BEVPoints", "bev_points", "heatmap_peaks", "render_bev_map", "render
 SIGMA_MIN = 0.25
 
 
-def _size_tuple(size: object) -> tuple[int, int]:
-    return bev_size_tuple(size, name="size")
-
-
 def _validity(valid: Tensor | None, B: int, N: int, device: torch.device) -> Tensor:
     """``valid`` as a ``(B, N)`` bool mask: given as a mask, as ``(B,)`` counts, or None (all valid)."""
     if valid is None:
@@ -41,33 +37,17 @@ def _validity(valid: Tensor | None, B: int, N: int, device: torch.device) -> Ten
     if not isinstance(valid, Tensor):
         raise TypeError(f"valid must be None, a (B, N) bool tensor or a (B,) count tensor, got {type(valid)}")
     if valid.dtype == torch.bool:
-        if tuple(valid.shape) != (B, N):
-            raise ValueError(f"valid as a mask must have shape (B, N) = {(B, N)}, got {tuple(valid.shape)}")
+        check_shape(valid, "valid as a mask", ["B", "N"], {"B": B, "N": N})
         return valid.to(device)
     if valid.is_floating_point() or valid.is_complex():
         raise TypeError(f"valid must be a bool mask (B, N) or integer counts (B,), got dtype {valid.dtype}")
-    if tuple(valid.shape) != (B,):
-        raise ValueError(f"valid as counts must have shape (B,) = ({B},), got {tuple(valid.shape)}")
-    if bool(((valid < 0) | (valid > N)).any()):
-        raise ValueError(f"valid counts must lie in [0, N = {N}], got {valid.tolist()}")
+    check_shape(valid, "valid as counts", ["B"], {"B": B})
+    check_value((valid >= 0) & (valid <= N), f"valid counts must lie in [0, N = {N}]", valid)
     return torch.arange(N, device=device).unsqueeze(0) < valid.to(device).unsqueeze(1)
 
 
-def _check_points(points: Tensor, name: str = "points") -> None:
-    if not isinstance(points, Tensor):
-        raise TypeError(f"{name} must be a tensor of shape (B, N, 2), got {type(points).__name__}")
-    if points.dim() != 3 or points.shape[-1] != 2:
-        raise ValueError(f"{name} must have shape (B, N, 2), got {tuple(points.shape)}")
-    if not points.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {points.dtype}")
-
-
-def _check_sigma(sigma: float) -> float:
-    if isinstance(sigma, bool) or not isinstance(sigma, int | float) or not math.isfinite(sigma):
-        raise TypeError(f"sigma must be a finite Python number, got {sigma!r}")
-    if sigma < SIGMA_MIN:
-        raise ValueError(f"sigma must be >= {SIGMA_MIN} px, got {sigma!r}")
-    return float(sigma)
+def _check_points(points: Tensor, name: str = "points") -> dict[str, int]:
+    return check_tensor(points, name, ["B", "N", "2"], dtype="floating")
 
 
 def render_heatmap(
@@ -116,12 +96,11 @@ def render_heatmap(
         (torch.Size([1, 1, 64, 128]), 2.0)
     """
     _check_points(points)
-    H, W = _size_tuple(size)
-    sigma = _check_sigma(sigma)
+    H, W = check_size(size, "size")
+    sigma = check_number(sigma, "sigma", ge=SIGMA_MIN, what=f"a finite number >= {SIGMA_MIN} px")
     B, N = points.shape[0], points.shape[1]
     mask = _validity(valid, B, N, points.device)
-    if not bool(torch.isfinite(points[mask]).all()):
-        raise ValueError("points must be finite where valid")
+    check_value(torch.isfinite(points).all(dim=-1) | ~mask, "points must be finite where valid")
     # Padding may hold NaN: replace it before any arithmetic so neither values nor gradients see it.
     pts = torch.where(mask.unsqueeze(-1), points, torch.zeros((), dtype=points.dtype, device=points.device))
     dtype, device = points.dtype, points.device
@@ -187,7 +166,7 @@ def bev_points(
     _check_points(feet_points, "feet_points")
     if not isinstance(camera, GroundCamera):
         raise TypeError(f"camera must be a GroundCamera, got {type(camera).__name__}")
-    size = bev_size_tuple(bev_size)
+    size = check_size(bev_size)
     B, N = feet_points.shape[0], feet_points.shape[1]
     if camera.batch_size not in (1, B):
         raise ValueError(f"feet_points have batch size {B} but camera has {camera.batch_size}")
@@ -214,16 +193,11 @@ def render_bev_map(
         falls inside the map.
     """
     pts = bev_points(feet_points, camera, bev_size, valid)
-    return render_heatmap(pts.bev, bev_size_tuple(bev_size), sigma=sigma, valid=pts.valid)
+    return render_heatmap(pts.bev, check_size(bev_size), sigma=sigma, valid=pts.valid)
 
 
-def _check_map(heatmap: Tensor, name: str = "heatmap") -> None:
-    if not isinstance(heatmap, Tensor):
-        raise TypeError(f"{name} must be a tensor of shape (B, 1, H, W), got {type(heatmap).__name__}")
-    if heatmap.dim() != 4 or heatmap.shape[1] != 1:
-        raise ValueError(f"{name} must have shape (B, 1, H, W), got {tuple(heatmap.shape)}")
-    if not heatmap.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {heatmap.dtype}")
+#: The shape of every map of the protocol: heatmaps, BEV maps, risk maps and masks.
+MAP_SHAPE = ("B", "1", "H", "W")
 
 
 def heatmap_peaks(heatmap: Tensor, nms_size: int = 5, threshold: float = 1e-3) -> list[Tensor]:
@@ -253,13 +227,10 @@ def heatmap_peaks(heatmap: Tensor, nms_size: int = 5, threshold: float = 1e-3) -
         >>> heatmap_peaks(m)[0].tolist()
         [[0, 0], [4, 3]]
     """
-    _check_map(heatmap)
-    if isinstance(nms_size, bool) or not isinstance(nms_size, int) or nms_size < 1 or nms_size % 2 == 0:
-        raise ValueError(f"nms_size must be a positive odd integer, got {nms_size!r}")
-    if isinstance(threshold, bool) or not isinstance(threshold, int | float) or not math.isfinite(threshold):
-        raise TypeError(f"threshold must be a finite number, got {threshold!r}")
-    if not bool(torch.isfinite(heatmap).all()):
-        raise ValueError("heatmap must be finite (no NaN or inf)")
+    check_tensor(heatmap, "heatmap", MAP_SHAPE, dtype="floating")
+    check_number(nms_size, "nms_size", integer=True, gt=0, odd=True, what="a positive odd integer")
+    threshold = check_number(threshold, "threshold")
+    check_value(torch.isfinite(heatmap), "heatmap must be finite (no NaN or inf)")
     x = heatmap.detach()[:, 0]
     cand = (x == _window_max(x, nms_size)) & _compare(x, threshold, strict=True)
     nz = torch.nonzero(cand)  # (K, 3): b, v, u in raster order
@@ -284,8 +255,8 @@ def _compare(x: Tensor, threshold: float, strict: bool) -> Tensor:
 def _window_max(x: Tensor, size: int) -> Tensor:
     """Maximum over the ``size × size`` window centred on each pixel of ``(B, H, W)``, cut at the border.
 
-    Equal to ``F.max_pool2d(x, size, 1, size // 2)`` (which pads with ``-inf``), separably with shifted
-    maxima: about 10× faster on the CPU at 384×512.
+    Equal to ``F.max_pool2d(x, size, 1, size // 2)`` (which pads with ``-inf``), computed separably with
+    shifted maxima (``2 (size - 1)`` elementwise maxima per pixel instead of ``size²`` window reads).
     """
     r = size // 2
     if r == 0:
