@@ -20,8 +20,9 @@ from collections.abc import Iterable, Mapping
 import torch
 from torch import Tensor
 
+from ._checks import check_nonnegative, check_number, check_same, check_tensor, check_value
 from .camera import GroundCamera
-from .heatmaps import _validity, heatmap_peaks
+from .heatmaps import MAP_SHAPE, _validity, heatmap_peaks
 from .risk import _check_distance, _disc_sum, _scale_tensor
 
 __all__ = ["TABLE1_COLUMNS", "SDCAAccumulator", "chamfer_distance", "evaluate_sdca", "mask_iou"]
@@ -34,14 +35,8 @@ _BLOCK = 1 << 22
 
 
 def _check_set(p: Tensor, name: str) -> None:
-    if not isinstance(p, Tensor):
-        raise TypeError(f"{name} must be a (K, 2) tensor of world points, got {type(p).__name__}")
-    if p.dim() != 2 or p.shape[-1] != 2:
-        raise ValueError(f"{name} must have shape (K, 2), got {tuple(p.shape)}")
-    if not p.is_floating_point():
-        raise TypeError(f"{name} must be floating point, got dtype {p.dtype}")
-    if not bool(torch.isfinite(p).all()):
-        raise ValueError(f"{name} must be finite")
+    check_tensor(p, name, ["K", "2"], dtype="floating")
+    check_value(torch.isfinite(p), f"{name} must be finite")
 
 
 def _nearest(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
@@ -84,17 +79,10 @@ def chamfer_distance(pred: Tensor, gt: Tensor, empty_distance: float = EMPTY_DIS
     """
     _check_set(pred, "pred")
     _check_set(gt, "gt")
-    if pred.dtype != gt.dtype or pred.device != gt.device:
-        raise TypeError(
-            f"pred and gt must share dtype and device, got {pred.dtype}/{pred.device} "
-            f"and {gt.dtype}/{gt.device}"
-        )
-    if (
-        isinstance(empty_distance, bool)
-        or not isinstance(empty_distance, int | float)
-        or not empty_distance >= 0
-    ):
-        raise ValueError(f"empty_distance must be a non-negative number of metres, got {empty_distance!r}")
+    check_same(pred=pred, gt=gt)
+    empty_distance = check_number(
+        empty_distance, "empty_distance", ge=0, finite=False, what="a non-negative number of metres"
+    )
     M, N = pred.shape[0], gt.shape[0]
     if M == 0 and N == 0:
         return pred.new_zeros(())
@@ -111,46 +99,32 @@ def mask_iou(pred_mask: Tensor, gt_mask: Tensor) -> Tensor:
         pred_mask, gt_mask: ``(B, 1, H, W)`` (or any ``(B, ...)``) bool tensors of one shape.
 
     Returns:
-        ``(B,)`` float64 in ``[0, 1]``.
+        ``(B,)`` float64 in ``[0, 1]``; empty for an empty batch.
     """
-    for name, m in (("pred_mask", pred_mask), ("gt_mask", gt_mask)):
-        if not isinstance(m, Tensor) or m.dtype != torch.bool or m.dim() < 1:
-            raise TypeError(f"{name} must be a bool tensor of shape (B, ...), got {getattr(m, 'dtype', m)}")
+    check_tensor(pred_mask, "pred_mask", ["B", "..."], dtype="bool")
+    check_tensor(gt_mask, "gt_mask", ["B", "..."], dtype="bool")
     if pred_mask.shape != gt_mask.shape:
         raise ValueError(
             f"pred_mask and gt_mask must have one shape, got {tuple(pred_mask.shape)} "
             f"and {tuple(gt_mask.shape)}"
         )
-    B = pred_mask.shape[0]
-    inter = (pred_mask & gt_mask).reshape(B, -1).sum(1).to(torch.float64)
-    union = (pred_mask | gt_mask).reshape(B, -1).sum(1).to(torch.float64)
+    # Per image: one row each (a reshape to (B, -1) is ambiguous for B = 0, flatten is not).
+    rows = (lambda m: m.flatten(1)) if pred_mask.dim() > 1 else (lambda m: m.unsqueeze(1))
+    inter = rows(pred_mask & gt_mask).sum(1).to(torch.float64)
+    union = rows(pred_mask | gt_mask).sum(1).to(torch.float64)
     return torch.where(union > 0, inter / union.clamp_min(1.0), torch.ones_like(union))
 
 
 def _check_bev_pair(pred: Tensor, target: Tensor) -> None:
-    for name, x in (("pred", pred), ("target", target)):
-        if not isinstance(x, Tensor):
-            raise TypeError(f"{name} must be a (B, 1, H, W) tensor, got {type(x).__name__}")
-        if x.dim() != 4 or x.shape[1] != 1:
-            raise ValueError(f"{name} must have shape (B, 1, H, W), got {tuple(x.shape)}")
-        if not x.is_floating_point():
-            raise TypeError(f"{name} must be floating point, got dtype {x.dtype}")
-    if pred.shape != target.shape:
-        raise ValueError(
-            f"pred and target must have one shape (same batch size and BEV size), got {tuple(pred.shape)} "
-            f"and {tuple(target.shape)}"
-        )
+    dims = check_tensor(pred, "pred", MAP_SHAPE, dtype="floating")
+    check_tensor(target, "target", MAP_SHAPE, dtype="floating", sizes=dims)
     if pred.device != target.device:
         raise ValueError(f"pred is on {pred.device} but target is on {target.device}")
     for name, x in (("pred", pred), ("target", target)):
-        if not bool(torch.isfinite(x).all()):
-            raise ValueError(f"{name} must be finite (no NaN or inf)")
-        low = float(x.min()) if x.numel() else 0.0
-        if low < 0:
-            raise ValueError(
-                f"{name} must be non-negative (a density of people per BEV pixel), got a minimum of {low:g}; "
-                "clamp a model's output at 0 first"
-            )
+        check_value(torch.isfinite(x), f"{name} must be finite (no NaN or inf)")
+        check_nonnegative(
+            " (a density of people per BEV pixel; clamp a model's output at 0 first)", **{name: x}
+        )
 
 
 def _geometry(
@@ -174,22 +148,23 @@ def _geometry(
         s = cam.bev_scale(H).expand(batch)
         return _scale_tensor(s, batch, device), cam.world_from_bev((H, W)).expand(batch, 3, 3)
     if world_from_bev is not None:
-        if not isinstance(world_from_bev, Tensor) or not world_from_bev.is_floating_point():
-            raise TypeError("world_from_bev must be a floating-point (B, 3, 3) tensor")
+        check_tensor(world_from_bev, "world_from_bev", dtype="floating")
         T = world_from_bev.detach().to(device=device, dtype=torch.float64)
         if T.dim() == 2:
             T = T.unsqueeze(0)
         if T.shape[-2:] != (3, 3) or T.shape[0] not in (1, batch):
             raise ValueError(f"world_from_bev must have shape (B, 3, 3), B = {batch}, got {tuple(T.shape)}")
-        if not bool(torch.isfinite(T).all()):
-            raise ValueError("world_from_bev must be finite")
+        check_value(torch.isfinite(T), "world_from_bev must be finite")
         T = T.expand(batch, 3, 3)
-        # _W T_B = [[0, -s, .], [-s, 0, .], [0, 0, 1]] (supplement eq. wTB): the scale is -T[0, 1].
+        # _W T_B = [[0, -s, .], [-s, 0, .], [0, 0, 1]] (supplement eq. S7): the scale is -T[0, 1].
         s_T = _scale_tensor(-T[:, 0, 1], batch, device)
         if scale is not None:
             s = _scale_tensor(scale, batch, device)
-            if not torch.allclose(s, s_T, rtol=1e-6, atol=0):
-                raise ValueError(f"scale {s.tolist()} disagrees with world_from_bev's {s_T.tolist()}")
+            check_value(
+                torch.isclose(s, s_T, rtol=1e-6, atol=0),
+                "scale disagrees with world_from_bev's (-world_from_bev[:, 0, 1])",
+                lambda: f"got {s.tolist()} and {s_T.tolist()}",
+            )
         return s_T, T
     if scale is None:
         raise ValueError("evaluate_sdca needs the BEV geometry: pass camera, scale or world_from_bev")
@@ -280,10 +255,7 @@ def evaluate_sdca(
     _check_bev_pair(pred, target)
     B, _, H, W = pred.shape
     d0 = _check_distance(safe_distance)
-    if isinstance(risk_threshold, bool) or not isinstance(risk_threshold, int | float):
-        raise TypeError(f"risk_threshold must be a number, got {risk_threshold!r}")
-    if not math.isfinite(risk_threshold):
-        raise ValueError(f"risk_threshold must be finite, got {risk_threshold!r}")
+    risk_threshold = check_number(risk_threshold, "risk_threshold")
     dev = pred.device
     s, T = _geometry(camera, scale, world_from_bev, B, (H, W), dev)
 
@@ -299,13 +271,8 @@ def evaluate_sdca(
         iou = mask_iou(pm, gm)
         area = s * s * (H * W)
         if roi_mask is not None:
-            if (
-                not isinstance(roi_mask, Tensor)
-                or roi_mask.dtype != torch.bool
-                or roi_mask.shape != pred.shape
-            ):
-                raise ValueError(f"roi_mask must be a bool tensor of shape {tuple(pred.shape)}")
-            area = s * s * roi_mask.to(dev).reshape(B, -1).sum(1).to(torch.float64)
+            check_tensor(roi_mask, "roi_mask", MAP_SHAPE, dtype="bool", sizes={"B": B, "H": H, "W": W})
+            area = s * s * roi_mask.to(dev).sum(dim=(1, 2, 3)).to(torch.float64)
         g_pred = _safe_div((p64 * pm).sum(dim=(1, 2, 3)), area)
         g_gt = _safe_div((t64 * gm).sum(dim=(1, 2, 3)), area)
 
@@ -359,18 +326,10 @@ def _gt_sets(
 ) -> list[Tensor]:
     if T is None:
         raise ValueError("gt_points are world metres: pass camera or world_from_bev to place them on the map")
-    if not isinstance(gt_points, Tensor) or gt_points.dim() != 3 or gt_points.shape[-1] != 2:
-        raise ValueError(
-            f"gt_points must be a (B, N, 2) tensor, got {getattr(gt_points, 'shape', gt_points)}"
-        )
-    if gt_points.shape[0] != B:
-        raise ValueError(f"gt_points have batch size {gt_points.shape[0]} but the maps have {B}")
-    if not gt_points.is_floating_point():
-        raise TypeError(f"gt_points must be floating point, got dtype {gt_points.dtype}")
+    check_tensor(gt_points, "gt_points", ["B", "N", "2"], dtype="floating", sizes={"B": B})
     mask = _validity(gt_valid, B, gt_points.shape[1], device)
     pts = gt_points.detach().to(device=device, dtype=torch.float64)
-    if not bool(torch.isfinite(pts[mask]).all()):
-        raise ValueError("gt_points must be finite where valid")
+    check_value(torch.isfinite(pts).all(dim=-1) | ~mask, "gt_points must be finite where valid")
     H, W = bev_size
     # BEV pixel of each point: invert the 2x2 part of the affine _W T_B.
     uv = torch.linalg.solve(T[:, :2, :2], (pts.nan_to_num() - T[:, None, :2, 2]).transpose(1, 2)).transpose(

@@ -1,10 +1,10 @@
 r"""Local and global infection-risk measures on the BEV map (BEV-Net paper §3.4).
 
-* :func:`risk_map`: :math:`R = M_{BEV} * K`, ``K`` the disc of radius :math:`r = d_0 / s` BEV pixels (the
-  count of people within the safe distance of each ground point), each image with its own radius.
+* :func:`risk_map`: :math:`R = M_{BEV} * K` (paper eq. 7), ``K`` the disc of radius :math:`r = d_0 / s` BEV
+  pixels (the count of people within the safe distance of each ground point), each image with its own radius.
 * :func:`risk_mask`: :math:`R \ge r_0` (``r_0 = 1.8``: a point with at least two people within ``d_0``).
-* :func:`global_risk`: :math:`R_g = \frac{1}{s^2 H W}\sum_{R \ge r_0} M_{BEV}`, people in violation per
-  square metre.
+* :func:`global_risk` (paper eq. 8): :math:`R_g = \frac{1}{s^2 H W}\sum_{R \ge r_0} M_{BEV}`, people in
+  violation per square metre.
 * :func:`individual_risk`: the local risk at each person's BEV pixel.
 * :func:`violating_pairs`: the pairs of people closer than ``d_0``, with their distances.
 
@@ -21,26 +21,21 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .heatmaps import _compare
+from ._checks import check_nonnegative, check_number, check_shape, check_tensor, check_value
+from .heatmaps import MAP_SHAPE, _compare
 
 __all__ = ["global_risk", "individual_risk", "risk_map", "risk_mask", "violating_pairs"]
 
 
-def _check_map(x: Tensor, name: str) -> None:
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a tensor of shape (B, 1, H, W), got {type(x).__name__}")
-    if x.dim() != 4 or x.shape[1] != 1:
-        raise ValueError(f"{name} must have shape (B, 1, H, W), got {tuple(x.shape)}")
-    if not x.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} must be finite (no NaN or inf)")
+def _check_map(x: Tensor, name: str, sizes: dict[str, int] | None = None) -> dict[str, int]:
+    """A finite floating ``(B, 1, H, W)`` map; returns its named sizes."""
+    dims = check_tensor(x, name, MAP_SHAPE, dtype="floating", sizes=sizes)
+    check_value(torch.isfinite(x), f"{name} must be finite (no NaN or inf)")
+    return dims
 
 
 def _check_distance(d: float, name: str = "safe_distance") -> float:
-    if isinstance(d, bool) or not isinstance(d, int | float) or not math.isfinite(d) or d <= 0:
-        raise ValueError(f"{name} must be a positive finite number of metres, got {d!r}")
-    return float(d)
+    return check_number(d, name, gt=0, what="a positive finite number of metres")
 
 
 def _scale_tensor(scale: float | Tensor, batch: int, device: torch.device) -> Tensor:
@@ -49,15 +44,12 @@ def _scale_tensor(scale: float | Tensor, batch: int, device: torch.device) -> Te
         if not scale.is_floating_point():
             raise TypeError(f"scale must be a floating-point tensor or a number, got dtype {scale.dtype}")
         s = scale.detach().to(device=device, dtype=torch.float64)
-    elif isinstance(scale, int | float) and not isinstance(scale, bool):
-        s = torch.tensor(float(scale), dtype=torch.float64, device=device)
     else:
-        raise TypeError(f"scale must be a number or a (B,) tensor, got {type(scale).__name__}")
+        s = torch.tensor(check_number(scale, "scale", finite=False), dtype=torch.float64, device=device)
     if s.dim() > 1 or (s.dim() == 1 and s.shape[0] not in (1, batch)):
         raise ValueError(f"scale must be a scalar or have shape (B,) = ({batch},), got {tuple(s.shape)}")
     s = s.reshape(-1).expand(batch)
-    if not bool((torch.isfinite(s) & (s > 0)).all()):
-        raise ValueError(f"scale must be positive and finite (metres per BEV pixel), got {s.tolist()}")
+    check_value(torch.isfinite(s) & (s > 0), "scale must be positive and finite (metres per BEV pixel)", s)
     return s
 
 
@@ -78,15 +70,16 @@ def _fast_len(n: int) -> int:
 
 
 def risk_map(bev_map: Tensor, scale: float | Tensor, safe_distance: float = 1.5) -> Tensor:
-    r"""Local risk :math:`R = M_{BEV} * K` with a disc of radius ``safe_distance / scale`` (paper §3.4).
+    r"""Local risk :math:`R = M_{BEV} * K` (paper eq. 7) with a disc of radius ``safe_distance / scale``.
 
     ``R(u, v)`` is the mass of the map within the safe distance of the ground point ``(u, v)``: the number
     of people within ``d_0`` for a map whose people sum to 1 each. The disc holds the integer offsets with
     ``du² + dv² <= r²``; outside the map is empty. Each image has its own radius.
 
-    Computed exactly up to float64 rounding (about 1e-13 here) by a batched FFT convolution, zero-padded
-    so that nothing wraps around: the cost does not grow with the radius (radii reach hundreds of pixels
-    for low, steep cameras), unlike a direct convolution. Differentiable with respect to ``bev_map``.
+    Computed in float64 by a batched FFT convolution, zero-padded so that nothing wraps around: exact up to
+    the FFT's rounding, and the cost does not grow with the radius (radii reach hundreds of pixels for
+    low, steep cameras), unlike a direct convolution. Differentiable with respect to ``bev_map``. An empty
+    batch gives an empty result.
 
     Args:
         bev_map: ``(B, 1, H, W)`` BEV location map, finite.
@@ -100,8 +93,9 @@ def risk_map(bev_map: Tensor, scale: float | Tensor, safe_distance: float = 1.5)
     d0 = _check_distance(safe_distance)
     s = _scale_tensor(scale, bev_map.shape[0], bev_map.device)
     out = _disc_sum(bev_map.to(torch.float64), (d0 / s) ** 2)
-    if bool((bev_map >= 0).all()):
-        out = out.clamp_min(0.0)  # the FFT's rounding noise around true zeros
+    # The FFT's rounding noise around true zeros: clamped where the map is non-negative (a tensor
+    # condition, so nothing is read back to the host).
+    out = torch.where((bev_map >= 0).all(), out.clamp_min(0.0), out)
     return out.to(bev_map.dtype)
 
 
@@ -111,10 +105,16 @@ def _disc_sum(x: Tensor, r2: Tensor) -> Tensor:
     One kernel FFT per image serves all its channels (the evaluation stacks prediction and ground truth).
     """
     B, _, H, W = x.shape
-    # Largest offset in any disc (+1 guards the square root's rounding; the kernel test is d² <= r²).
-    R = math.floor(math.sqrt(float(r2.max()))) + 1 if B > 0 else 0
-    # Offsets beyond the map never reach another pixel of it: crop the kernel there.
-    Ry, Rx = min(R, H - 1), min(R, W - 1)
+    if x.numel() == 0:  # an empty batch (or map): nothing to sum, and the FFT refuses empty sizes
+        return x.new_zeros(x.shape)
+    if torch.compiler.is_compiling():
+        # The radius is data: size the transform for the largest disc that matters, the whole map.
+        Ry, Rx = H - 1, W - 1
+    else:
+        # Largest offset in any disc (+1 guards the square root's rounding; the kernel test is d² <= r²).
+        R = math.floor(math.sqrt(float(r2.max()))) + 1
+        # Offsets beyond the map never reach another pixel of it: crop the kernel there.
+        Ry, Rx = min(R, H - 1), min(R, W - 1)
     N1, N2 = _fast_len(H + Ry), _fast_len(W + Rx)  # >= H + Ry: no circular wrap into the output
     dev = x.device
     dy = (torch.arange(N1, device=dev) + N1 // 2) % N1 - N1 // 2
@@ -137,22 +137,21 @@ def risk_mask(risk: Tensor, threshold: float = 1.8) -> Tensor:
         ``(B, 1, H, W)`` bool; the threshold is compared exactly whatever the dtype of ``risk``.
     """
     _check_map(risk, "risk")
-    if isinstance(threshold, bool) or not isinstance(threshold, int | float) or not math.isfinite(threshold):
-        raise ValueError(f"threshold must be a finite number, got {threshold!r}")
-    return _compare(risk, threshold, strict=False)
+    return _compare(risk, check_number(threshold, "threshold"), strict=False)
 
 
 def global_risk(
     bev_map: Tensor, mask: Tensor, scale: float | Tensor, roi_mask: Tensor | None = None
 ) -> Tensor:
-    r"""Global risk :math:`R_g = \frac{1}{s^2 H W} \sum_{u,v:\,R(u,v) \ge r_0} M_{BEV}(u, v)` (paper §3.4).
+    r"""Global risk :math:`R_g = \frac{1}{s^2 H W} \sum_{u,v:\,R(u,v) \ge r_0} M_{BEV}(u, v)` (paper eq. 8).
 
     People in violation of the safe distance per square metre of the BEV canvas. With ``roi_mask`` the
     denominator is instead the visible ground area ``s² · |roi|`` (an option; the paper divides by the
     whole canvas); an empty ``roi_mask`` gives 0.
 
     Args:
-        bev_map: ``(B, 1, H, W)`` BEV location map.
+        bev_map: ``(B, 1, H, W)`` BEV location map, finite and non-negative (a density of people; a
+            negative value would count as people taken away).
         mask: ``(B, 1, H, W)`` bool risk mask from :func:`risk_mask`.
         scale: metres per BEV pixel, a positive number or ``(B,)``.
         roi_mask: optional ``(B, 1, H, W)`` bool, the BEV pixels that see visible ground.
@@ -160,24 +159,17 @@ def global_risk(
     Returns:
         ``(B,)`` in people per square metre, float64.
     """
-    _check_map(bev_map, "bev_map")
+    dims = _check_map(bev_map, "bev_map")
+    check_nonnegative(" (a density of people per BEV pixel)", bev_map=bev_map)
     B, _, H, W = bev_map.shape
-    _check_bool_mask(mask, "mask", tuple(bev_map.shape))
+    check_tensor(mask, "mask", MAP_SHAPE, dtype="bool", sizes=dims)
     s = _scale_tensor(scale, B, bev_map.device)
     total = (bev_map.to(torch.float64) * mask).sum(dim=(1, 2, 3))
     if roi_mask is None:
         return total / (s * s * (H * W))
-    _check_bool_mask(roi_mask, "roi_mask", tuple(bev_map.shape))
+    check_tensor(roi_mask, "roi_mask", MAP_SHAPE, dtype="bool", sizes=dims)
     pixels = roi_mask.sum(dim=(1, 2, 3)).to(torch.float64)
     return torch.where(pixels > 0, total / (s * s * pixels.clamp_min(1.0)), torch.zeros_like(total))
-
-
-def _check_bool_mask(m: Tensor, name: str, shape: tuple[int, ...]) -> None:
-    if not isinstance(m, Tensor) or m.dtype != torch.bool:
-        got = m.dtype if isinstance(m, Tensor) else type(m).__name__
-        raise TypeError(f"{name} must be a bool tensor, got {got}")
-    if tuple(m.shape) != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {tuple(m.shape)}")
 
 
 def individual_risk(risk: Tensor, points: Sequence[Tensor] | Tensor) -> list[Tensor]:
@@ -198,19 +190,17 @@ def individual_risk(risk: Tensor, points: Sequence[Tensor] | Tensor) -> list[Ten
     _check_map(risk, "risk")
     B, _, H, W = risk.shape
     if isinstance(points, Tensor):
-        if points.dim() != 3 or points.shape[-1] != 2:
-            raise ValueError(f"points as one tensor must have shape (B, K, 2), got {tuple(points.shape)}")
+        check_shape(points, "points as one tensor", ["B", "K", "2"])
         points = list(points)
     if len(points) != B:
         raise ValueError(f"points must hold one point set per image ({B}), got {len(points)}")
     out = []
     for b, p in enumerate(points):
-        if not isinstance(p, Tensor) or p.dim() != 2 or p.shape[-1] != 2:
-            raise ValueError(f"points[{b}] must be a (K, 2) tensor of (u, v) pixels")
+        check_tensor(p, f"points[{b}]", ["K", "2"])
         pi = torch.floor(p + 0.5).long() if p.is_floating_point() else p.long()
         u, v = pi[:, 0].to(risk.device), pi[:, 1].to(risk.device)
-        if bool(((u < 0) | (u >= W) | (v < 0) | (v >= H)).any()):
-            raise ValueError(f"points[{b}] has pixels outside the {H}x{W} map")
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        check_value(inside, f"points[{b}] has pixels outside the {H}x{W} map")
         out.append(risk[b, 0, v, u])
     return out
 
@@ -231,12 +221,8 @@ def violating_pairs(
     d0 = _check_distance(safe_distance)
     if not isinstance(world_points, Tensor):
         return [violating_pairs(p, d0) for p in world_points]
-    if world_points.dim() != 2 or world_points.shape[-1] != 2:
-        raise ValueError(f"world_points must have shape (N, 2), got {tuple(world_points.shape)}")
-    if not world_points.is_floating_point():
-        raise TypeError(f"world_points must be floating point, got dtype {world_points.dtype}")
-    if not bool(torch.isfinite(world_points).all()):
-        raise ValueError("world_points must be finite")
+    check_tensor(world_points, "world_points", ["N", "2"], dtype="floating")
+    check_value(torch.isfinite(world_points), "world_points must be finite")
     N = world_points.shape[0]
     pairs, dists = [], []
     rows = max(1, (1 << 22) // max(N, 1))  # bound the memory of a block of distances

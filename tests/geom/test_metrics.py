@@ -344,3 +344,23 @@ class TestSDCAAccumulator:
         cam, pred, target, _ = _scene(0)
         with pytest.raises(ValueError, match="ids"):
             acc.update(evaluate_sdca(pred, target, cam), ids=["a"])
+
+
+class TestIssue17:
+    """Defects found by review (issue 17), each failing before its fix."""
+
+    def test_empty_batch(self):
+        # B = 0 raised MKL's "DFTI ERROR" (evaluate_sdca) and a reshape error (mask_iou).
+        empty = torch.zeros(0, 1, *BEV, dtype=torch.float64)
+        out = evaluate_sdca(empty, empty, scale=0.1)
+        for key in ("bev_mse", "chamfer", "chamfer_n", "risk_iou", "global_risk_se", "num_pred", "num_gt"):
+            assert out[key].shape == (0,) and out[key].dtype == torch.float64, key
+        cams = GroundCamera.create(torch.zeros(0, dtype=torch.float64) + 5.0, 0.5, 400.0, 400.0, 256.0, 192.0)
+        out = evaluate_sdca(empty, empty, cams, details=True)
+        assert out["chamfer"].shape == (0,) and out["pred_points"] == [] and out["gt_points"] == []
+        m = torch.zeros(0, 1, 3, 3, dtype=torch.bool)
+        assert mask_iou(m, m).shape == (0,)
+        assert mask_iou(torch.zeros(0, dtype=torch.bool), torch.zeros(0, dtype=torch.bool)).shape == (0,)
+        acc = SDCAAccumulator()
+        acc.update(evaluate_sdca(empty, empty, scale=0.1))
+        assert len(acc) == 0

@@ -222,3 +222,34 @@ class TestViolatingPairs:
             violating_pairs(torch.zeros(3, 3))
         with pytest.raises(ValueError, match="finite"):
             violating_pairs(torch.tensor([[float("nan"), 0.0]]))
+
+
+class TestIssue17:
+    """Defects found by review (issue 17), each failing before its fix."""
+
+    def test_empty_batch(self):
+        # B = 0 raised MKL's "DFTI ERROR" from the FFT.
+        out = risk_map(torch.zeros(0, 1, 8, 9), 0.1)
+        assert out.shape == (0, 1, 8, 9)
+        assert risk_map(torch.zeros(0, 1, 8, 9), torch.zeros(0) + 0.1).shape == (0, 1, 8, 9)
+        mask = risk_mask(out)
+        assert mask.shape == (0, 1, 8, 9)
+        assert global_risk(out, mask, 0.1).shape == (0,)
+
+    def test_negative_density_is_refused_by_global_risk(self):
+        # A negative map gave R_g = -0.65 people per square metre.
+        m = torch.zeros(1, 1, 4, 4, dtype=torch.float64)
+        m[0, 0, 1, 1] = -1.0
+        with pytest.raises(ValueError, match=r"bev_map must be non-negative .*, got a minimum of -1"):
+            global_risk(m, torch.ones(1, 1, 4, 4, dtype=torch.bool), 0.1)
+
+
+def test_risk_map_stays_linear_for_signed_maps():
+    # risk_map is a convolution: a signed map (a difference of maps) keeps its sign, no clamp at 0.
+    m = torch.zeros(1, 1, 5, 5, dtype=torch.float64)
+    m[0, 0, 2, 2] = -1.0
+    r = risk_map(m, 1.0, safe_distance=1.0)  # radius 1: the centre and its 4 neighbours
+    assert float(r.sum()) == pytest.approx(-5.0, abs=1e-12)
+    ref = np.zeros((5, 5))
+    ref[2, 2] = ref[1, 2] = ref[3, 2] = ref[2, 1] = ref[2, 3] = -1.0
+    np.testing.assert_allclose(r[0, 0].numpy(), ref, atol=1e-12)
