@@ -8,6 +8,14 @@ numpy. Conventions: ``docs/geometry.md``.
 """
 
 from ._checks import PITCH_MAX, PITCH_MIN, checks, checks_mode, set_checks
+from .calibration import (
+    CALIBRATION_FORMAT,
+    Calibration,
+    calibrate_ground_points,
+    calibrate_head_feet,
+    calibrate_head_feet_batch,
+    predict_heads,
+)
 from .camera import CITYUHK_FOV_DEG, GroundCamera, focal_from_fov
 from .heatmaps import BEVPoints, bev_points, heatmap_peaks, render_bev_map, render_heatmap
 from .homography import (
@@ -24,6 +32,7 @@ from .homography import (
 from .metrics import SDCAAccumulator, chamfer_distance, evaluate_sdca, mask_iou
 from .points import bev_to_image, bev_to_world, image_to_bev, image_to_world, world_to_bev, world_to_image
 from .risk import global_risk, individual_risk, risk_map, risk_mask, violating_pairs
+from .uncertainty import ground_distance_sd, pairwise_distance_sd, probability_closer
 from .warp import (
     HEAD_PLANE_HEIGHTS,
     HEIGHT_MIN,
@@ -40,6 +49,7 @@ from .warp import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "CALIBRATION_FORMAT",
     "CITYUHK_FOV_DEG",
     "HEAD_PLANE_HEIGHTS",
     "HEIGHT_MIN",
@@ -48,6 +58,7 @@ __all__ = [
     "BEVPoints",
     "BEVTransform",
     "BEVWarpPlan",
+    "Calibration",
     "GroundCamera",
     "GroupBEVTransform",
     "SDCAAccumulator",
@@ -61,12 +72,16 @@ __all__ = [
     "bev_to_world",
     "bev_warp",
     "bev_warp_plan",
+    "calibrate_ground_points",
+    "calibrate_head_feet",
+    "calibrate_head_feet_batch",
     "chamfer_distance",
     "checks",
     "checks_mode",
     "evaluate_sdca",
     "focal_from_fov",
     "global_risk",
+    "ground_distance_sd",
     "heatmap_peaks",
     "image_from_bev",
     "image_from_bev_jacobian",
@@ -76,6 +91,9 @@ __all__ = [
     "image_warp",
     "individual_risk",
     "mask_iou",
+    "pairwise_distance_sd",
+    "predict_heads",
+    "probability_closer",
     "render_bev_map",
     "render_heatmap",
     "risk_map",

@@ -1,0 +1,904 @@
+r"""Camera calibration from image evidence: head/feet pairs of people, or points on the ground.
+
+The pose of a :class:`~sdca_geom.GroundCamera` (height ``h`` in metres, pitch ``θ`` in radians below
+the horizon) is fitted to image points with the geometry core's own projections
+(:func:`~sdca_geom.image_to_world`, :func:`~sdca_geom.world_to_image`, supplement eq. (S6) and its
+inverse) and their exact derivatives (forward-mode automatic differentiation through those functions).
+Everything is computed in float64. Method, decisions and real-data figures: ``docs/calibration.md``.
+
+* :func:`calibrate_head_feet` — people as calibration targets. A person whose feet are at pixel ``q``
+  stands on the ground point ``_W H_I q``; their head, ``head_height`` metres above it, is predicted at
+  ``_I H_W(h - head_height) _W H_I q``. The pose minimises a robust (soft-L1) cost of the pixel
+  residuals between predicted and annotated heads, each pair whitened by its own error model
+  ``σ² I + τ² g gᵀ`` (``σ``: the robust pixel scale of the fit; ``τ``: the prior spread of head heights,
+  ``g = ∂ head / ∂ head_height``). The pairs determine ``θ`` and ``h / head_height`` only (scaling ``h``
+  and ``head_height`` together leaves every predicted head unchanged), so the absolute height is as good
+  as the assumed head height.
+* :func:`calibrate_ground_points` — four or more ground points with metric coordinates in any planar
+  frame (a floor plan: its origin, rotation and handedness are free). A plane homography, decomposed
+  with the intrinsics, then refined in pixels; exact without noise.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ._checks import PITCH_MAX, PITCH_MIN
+from .camera import GroundCamera
+from .points import image_to_world, world_to_image
+
+__all__ = [
+    "CALIBRATION_FORMAT",
+    "HEIGHT_BOUNDS",
+    "STATED_HEIGHT_RANGE",
+    "STATED_PITCH_RANGE_DEG",
+    "Calibration",
+    "calibrate_ground_points",
+    "calibrate_head_feet",
+    "calibrate_head_feet_batch",
+    "predict_heads",
+]
+
+#: The ``format`` tag of a calibration dictionary / JSON file.
+CALIBRATION_FORMAT = "sdca-calibration/1"
+#: Bounds of the fitted camera height, metres (wide enough for any real camera).
+HEIGHT_BOUNDS = (0.5, 100.0)
+#: The CityUHK-X data set's stated camera ranges; an estimate outside them only warns.
+STATED_PITCH_RANGE_DEG = (10.0, 65.0)
+STATED_HEIGHT_RANGE = (2.2, 16.0)
+
+_F64 = torch.float64
+# Pitch bounds of the fit: the checked domain of the core, (0, 90°] in practice.
+_TH_LO, _TH_HI = PITCH_MIN, PITCH_MAX
+# Soft-L1 threshold in whitened units: pairs with a chi-square (2 dof) value beyond ~c² lose weight.
+_SOFT_C2 = 9.0
+# 99 % quantile of chi-square with 2 degrees of freedom: whitened pairs beyond it are outliers.
+_CHI2_99 = 9.2103
+# Median of chi-square with 2 degrees of freedom (2 ln 2): the robust scale matches it.
+_CHI2_MED = 2.0 * math.log(2.0)
+# The pixel scale is never estimated below this: annotations are not more precise than 0.1 px.
+_SIGMA_MIN = 0.1
+# Whitened chi-square value charged to a pair with no valid prediction under a trial pose (feet above
+# the trial horizon): a strong outlier, so poses that put real feet above the horizon lose.
+_Z_BAD = 400.0
+#: Pairs below which a warning says the pitch of one image scatters by degrees.
+FEW_PAIRS = 10
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A fitted camera pose with its uncertainty and the intrinsics it was fitted with.
+
+    Attributes:
+        height: camera height above the ground, metres.
+        pitch: angle below the horizon, radians.
+        covariance: ``(2, 2)`` float64 covariance of ``(height, pitch)`` in m² / m·rad / rad².
+        fu, fv, uc, vc: intrinsics in pixels of the image the points came from.
+        image_size: ``(H, W)`` of that image, or None when not known.
+        method: ``"head-feet"``, ``"ground-points"`` or ``"model"``.
+        head_height: the assumed head height (m) of a head-feet fit, else None.
+        head_height_sd: the prior spread of head heights (m) of a head-feet fit, else None.
+        n_pairs: pairs (or points, or frames) used.
+        inliers: ``(n_pairs,)`` bool, pairs consistent with the fit (all True for other methods).
+        rms_px: root mean square pixel residual of the inliers (0 for ``"model"``).
+        warnings: human-readable warnings (few pairs, an estimate at a bound or outside the stated
+            CityUHK-X ranges, pairs above the horizon, poor conditioning).
+        extra: further JSON-serialisable facts (e.g. ``per_image`` fits), kept by ``to_dict``.
+    """
+
+    height: float
+    pitch: float
+    covariance: Tensor
+    fu: float
+    fv: float
+    uc: float
+    vc: float
+    image_size: tuple[int, int] | None = None
+    method: str = "head-feet"
+    head_height: float | None = None
+    head_height_sd: float | None = None
+    n_pairs: int = 0
+    inliers: Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.bool))
+    rms_px: float = 0.0
+    warnings: tuple[str, ...] = ()
+    extra: dict = field(default_factory=dict)
+
+    # -- derived quantities --------------------------------------------------------------------
+    @property
+    def height_sd(self) -> float:
+        """Standard deviation of the height, metres."""
+        return math.sqrt(max(float(self.covariance[0, 0]), 0.0))
+
+    @property
+    def pitch_sd(self) -> float:
+        """Standard deviation of the pitch, radians."""
+        return math.sqrt(max(float(self.covariance[1, 1]), 0.0))
+
+    @property
+    def correlation(self) -> float:
+        """Correlation of height and pitch (0 when either sd is 0)."""
+        d = self.height_sd * self.pitch_sd
+        return float(self.covariance[0, 1]) / d if d > 0 else 0.0
+
+    @property
+    def n_inliers(self) -> int:
+        return int(self.inliers.sum()) if self.inliers.numel() else self.n_pairs
+
+    def camera(
+        self, image_size: tuple[int, int] | None = None, dtype: torch.dtype = torch.float64
+    ) -> GroundCamera:
+        """The calibrated camera as a one-camera :class:`GroundCamera` (pose fixed).
+
+        Args:
+            image_size: ``(H, W)`` of the map the camera is wanted for. When it differs from the
+                calibration's own ``image_size``, the intrinsics are rescaled per axis (a resized image:
+                ``fu, uc`` by ``W'/W``, ``fv, vc`` by ``H'/H``); None keeps the calibration's intrinsics.
+            dtype: of the camera's tensors.
+
+        Raises:
+            ValueError: an ``image_size`` that is not two positive integers, or one given for a
+                calibration that does not know its own image size.
+        """
+        fu, fv, uc, vc = self.fu, self.fv, self.uc, self.vc
+        if image_size is not None:
+            H, W = _size_pair(image_size, "image_size")
+            if self.image_size is None:
+                raise ValueError(
+                    "image_size: this calibration does not record the image size it was made for, so its "
+                    "intrinsics cannot be rescaled; call camera() without image_size"
+                )
+            H0, W0 = self.image_size
+            fu, uc = fu * W / W0, uc * W / W0
+            fv, vc = fv * H / H0, vc * H / H0
+        t = lambda x: torch.tensor([float(x)], dtype=dtype)
+        return GroundCamera.create(t(self.height), t(self.pitch), t(fu), t(fv), t(uc), t(vc))
+
+    # -- serialisation -------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form (``docs/calibration.md``): ``format``, ``method``, ``height_m``, ..."""
+        d: dict[str, Any] = {
+            "format": CALIBRATION_FORMAT,
+            "method": self.method,
+            "height_m": float(self.height),
+            "pitch_deg": math.degrees(self.pitch),
+            "height_sd_m": self.height_sd,
+            "pitch_sd_deg": math.degrees(self.pitch_sd),
+            "correlation": self.correlation,
+            "fu": float(self.fu),
+            "fv": float(self.fv),
+            "uc": float(self.uc),
+            "vc": float(self.vc),
+            "image_size": None if self.image_size is None else [int(x) for x in self.image_size],
+            "head_height_m": None if self.head_height is None else float(self.head_height),
+            "n_pairs": int(self.n_pairs),
+            "n_inliers": self.n_inliers,
+            "rms_px": float(self.rms_px),
+            "warnings": list(self.warnings),
+        }
+        if self.head_height_sd is not None:
+            d["head_height_sd_m"] = float(self.head_height_sd)
+        for k, v in self.extra.items():
+            d.setdefault(k, v)
+        return d
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> Calibration:
+        """Rebuild from :meth:`to_dict`'s form (e.g. a parsed calibration file).
+
+        Raises:
+            ValueError: a wrong ``format``, a missing key, or a value of the wrong type or outside its
+                domain; the message names the key.
+        """
+        if not isinstance(d, Mapping):
+            raise ValueError(f"a calibration must be a JSON object, got {type(d).__name__}")
+        fmt = d.get("format")
+        if fmt != CALIBRATION_FORMAT:
+            raise ValueError(f"format: expected {CALIBRATION_FORMAT!r}, got {fmt!r}")
+
+        def num(key: str, lo: float | None = None, hi: float | None = None, optional: bool = False):
+            if key not in d or d[key] is None:
+                if optional:
+                    return None
+                raise ValueError(f"{key}: missing")
+            v = d[key]
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(float(v)):
+                raise ValueError(f"{key}: expected a finite number, got {v!r}")
+            v = float(v)
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                raise ValueError(f"{key}: expected a value in [{lo:g}, {hi:g}], got {v:g}")
+            return v
+
+        height = num("height_m", 1e-6, math.inf)
+        pitch_deg = num("pitch_deg", math.degrees(PITCH_MIN), 90.0)
+        hsd = num("height_sd_m", 0.0, math.inf)
+        psd = math.radians(num("pitch_sd_deg", 0.0, math.inf))
+        corr = num("correlation", -1.0, 1.0)
+        fu, fv = num("fu", 1e-9, math.inf), num("fv", 1e-9, math.inf)
+        uc, vc = num("uc"), num("vc")
+        size = d.get("image_size")
+        image_size = None if size is None else _size_pair(size, "image_size")
+        method = d.get("method")
+        if not isinstance(method, str) or not method:
+            raise ValueError(f"method: expected a non-empty string, got {method!r}")
+        n_pairs = d.get("n_pairs", 0)
+        if isinstance(n_pairs, bool) or not isinstance(n_pairs, int) or n_pairs < 0:
+            raise ValueError(f"n_pairs: expected a non-negative integer, got {n_pairs!r}")
+        n_in = d.get("n_inliers", n_pairs)
+        if isinstance(n_in, bool) or not isinstance(n_in, int) or not 0 <= n_in <= n_pairs:
+            raise ValueError(f"n_inliers: expected an integer in [0, n_pairs], got {n_in!r}")
+        warns = d.get("warnings", [])
+        if not isinstance(warns, list) or not all(isinstance(w, str) for w in warns):
+            raise ValueError("warnings: expected a list of strings")
+        c = corr * hsd * psd
+        cov = torch.tensor([[hsd * hsd, c], [c, psd * psd]], dtype=_F64)
+        known = {
+            "format", "method", "height_m", "pitch_deg", "height_sd_m", "pitch_sd_deg", "correlation",
+            "fu", "fv", "uc", "vc", "image_size", "head_height_m", "head_height_sd_m", "n_pairs",
+            "n_inliers", "rms_px", "warnings",
+        }  # fmt: skip
+        inl = torch.zeros(n_pairs, dtype=torch.bool)
+        inl[:n_in] = True
+        return Calibration(
+            height=height,
+            pitch=math.radians(pitch_deg),
+            covariance=cov,
+            fu=fu,
+            fv=fv,
+            uc=uc,
+            vc=vc,
+            image_size=image_size,
+            method=method,
+            head_height=num("head_height_m", 1e-6, math.inf, optional=True),
+            head_height_sd=num("head_height_sd_m", 0.0, math.inf, optional=True),
+            n_pairs=n_pairs,
+            inliers=inl,
+            rms_px=num("rms_px", 0.0, math.inf, optional=True) or 0.0,
+            warnings=tuple(warns),
+            extra={k: v for k, v in d.items() if k not in known},
+        )
+
+
+def _size_pair(size: object, name: str) -> tuple[int, int]:
+    if (
+        not isinstance(size, Sequence)
+        or len(size) != 2
+        or not all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in size)
+    ):
+        raise ValueError(f"{name}: expected [H, W], two positive integers, got {size!r}")
+    return int(size[0]), int(size[1])
+
+
+# --------------------------------------------------------------------------------------------------
+# Head/feet pairs.
+# --------------------------------------------------------------------------------------------------
+
+
+def _as_points(x: object, name: str, batched: bool) -> Tensor:
+    t = torch.as_tensor(x, dtype=_F64) if not isinstance(x, Tensor) else x.detach().to(_F64)
+    want = 3 if batched else 2
+    if t.dim() != want or t.shape[-1] != 2:
+        shape = "(B, N, 2)" if batched else "(N, 2)"
+        raise ValueError(f"{name}: expected pixel points of shape {shape}, got {tuple(t.shape)}")
+    return t
+
+
+def _intrinsics(fu, fv, uc, vc, B: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    out = []
+    for name, v in (("fu", fu), ("fv", fv), ("uc", uc), ("vc", vc)):
+        t = torch.as_tensor(v, dtype=_F64).detach().reshape(-1)
+        if t.numel() not in (1, B):
+            raise ValueError(f"{name}: expected a number or {B} values, got {t.numel()}")
+        if not bool(torch.isfinite(t).all()) or (name in ("fu", "fv") and not bool((t > 0).all())):
+            raise ValueError(f"{name}: expected finite {'positive ' if name in ('fu', 'fv') else ''}pixels")
+        out.append(t.expand(B).clone())
+    return out[0], out[1], out[2], out[3]
+
+
+def _predict_heads(
+    feet: Tensor, h: Tensor, th: Tensor, hh: Tensor | float, K: tuple[Tensor, ...]
+) -> tuple[Tensor, Tensor]:
+    """Heads predicted from feet: ``_I H_W(h - hh) _W H_I(h) feet``; ``(B, N, 2)`` and validity ``(B, N)``."""
+    fu, fv, uc, vc = K
+    ground, front_f = image_to_world(feet, h, th, fu, fv, uc, vc)
+    head, front_h = world_to_image(ground, h, th, fu, fv, uc, vc, plane_height=hh)
+    ok = front_f & front_h & torch.isfinite(head).all(-1)
+    return head, ok
+
+
+def _predict_with_tangents(
+    feet: Tensor, logh: Tensor, th: Tensor, hh: float, K: tuple[Tensor, ...]
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Predicted heads ``(B, N, 2)``, validity, and their exact derivatives by ``log h``, ``θ`` and ``h0``.
+
+    Automatic differentiation through the core's projections. Every pair gets its own copy of its
+    camera's pose, so one reverse pass per image coordinate yields every pair's derivatives (each
+    prediction depends on its own copy only). The head-height derivative follows from the scale
+    invariance (a prediction depends on ``h / h0`` only): ``∂p/∂h0 = -(1 / h0) ∂p/∂log h``.
+    """
+    B, N = feet.shape[:2]
+    per_pair = lambda x: x.detach()[:, None].expand(B, N).reshape(-1)
+    with torch.enable_grad():
+        lp = per_pair(logh).clone().requires_grad_(True)
+        tp = per_pair(th).clone().requires_grad_(True)
+        p, ok = _predict_heads(feet.reshape(B * N, 1, 2), lp.exp(), tp, hh, tuple(per_pair(k) for k in K))
+        du = torch.autograd.grad(p[..., 0].sum(), [lp, tp], retain_graph=True)
+        dv = torch.autograd.grad(p[..., 1].sum(), [lp, tp])
+    ok = ok.reshape(B, N)
+    z = torch.zeros(B, N, 2, dtype=_F64)
+    keep = lambda x: torch.where(ok[..., None], x, z)
+    t_l = keep(torch.stack([du[0], dv[0]], -1).reshape(B, N, 2))
+    t_t = keep(torch.stack([du[1], dv[1]], -1).reshape(B, N, 2))
+    return keep(p.detach().reshape(B, N, 2)), ok, t_l, t_t, -t_l / hh
+
+
+def _split(r: Tensor, g: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Components of ``r`` along and across the head-height direction ``g``, and ``|g|²``."""
+    g2 = (g * g).sum(-1)
+    gn = g / g2.clamp_min(1e-300).sqrt()[..., None]
+    par = (r * gn).sum(-1)
+    perp = r[..., 0] * (-gn[..., 1]) + r[..., 1] * gn[..., 0]
+    return par, perp, g2
+
+
+def _whitened_chi2(par: Tensor, perp: Tensor, g2: Tensor, sigma: Tensor, tau: float) -> Tensor:
+    s2 = (sigma * sigma)[..., None]
+    return par * par / (s2 + tau * tau * g2) + perp * perp / s2
+
+
+def _robust_sigma(par: Tensor, perp: Tensor, g2: Tensor, use: Tensor, tau: float) -> Tensor:
+    """Pixel scale ``σ`` (per camera) at which the median whitened chi-square of the used pairs is 2 ln 2.
+
+    The whitened chi-square of a pair is ``r∥² / (σ² + τ² |g|²) + r⊥² / σ²``, decreasing in ``σ``; the
+    fixed point ``σ² ← σ² median(z) / (2 ln 2)`` reaches it in a few steps from the ``τ = 0`` value (exact
+    when ``τ = 0``). A small-sample factor ``M / (M - 2)`` (``M`` residuals, 2 parameters) corrects for
+    the fitted pose. Never below 0.1 px.
+    """
+    nan = torch.full_like(par, math.nan)
+    r2 = torch.where(use, par * par + perp * perp, nan)
+    s2 = (torch.nanmedian(r2, dim=-1).values / _CHI2_MED).clamp_min(_SIGMA_MIN**2)
+    for _ in range(8):
+        z = torch.where(use, _whitened_chi2(par, perp, g2, s2.sqrt(), tau), nan)
+        s2 = (s2 * torch.nanmedian(z, dim=-1).values / _CHI2_MED).clamp_min(_SIGMA_MIN**2)
+    m = 2.0 * use.sum(-1).to(_F64)
+    return s2.sqrt() * torch.sqrt(m / (m - 2.0).clamp_min(1.0))
+
+
+def _soft_l1(z: Tensor) -> Tensor:
+    return 2.0 * _SOFT_C2 * (torch.sqrt(1.0 + z / _SOFT_C2) - 1.0)
+
+
+def _relative_cost(head: Tensor, feet: Tensor, use: Tensor, logh: Tensor, th: Tensor, hh: float, K) -> Tensor:
+    """Scale-free robust cost of a pose, for choosing among starts: soft-L1 of each pair's head error
+    relative to the person's pixel height, with 5 % as the unit."""
+    p, ok = _predict_heads(feet, logh.exp(), th, hh, K)
+    size = (head - feet).norm(dim=-1).clamp_min(1.0)
+    e2 = ((p - head) ** 2).sum(-1) / (0.05 * size) ** 2
+    e2 = torch.where(ok, e2, torch.full_like(e2, _Z_BAD))
+    return torch.where(use, _soft_l1(e2), torch.zeros_like(e2)).sum(-1)
+
+
+def _grid_starts(head, feet, use, hh, K, n_starts: int) -> tuple[Tensor, Tensor]:
+    """Up to ``n_starts`` distinct starting poses per camera from a coarse grid: ``(B, S)`` each."""
+    B, N = use.shape
+    # A coarse grid only picks starts: at most 32 pairs per camera take part (evenly spaced ones).
+    if N > 32:
+        idx = torch.linspace(0, N - 1, 32).round().long()
+        head, feet, use = head[:, idx], feet[:, idx], use[:, idx]
+    th_g = torch.deg2rad(torch.arange(1.0, 90.0, 4.0, dtype=_F64))
+    lh_g = torch.linspace(math.log(HEIGHT_BOUNDS[0] * 1.1), math.log(HEIGHT_BOUNDS[1] * 0.9), 12, dtype=_F64)
+    T, L = torch.meshgrid(th_g, lh_g, indexing="ij")
+    T, L = T.reshape(-1), L.reshape(-1)
+    G = T.numel()
+    rep = lambda x: x.repeat_interleave(G, 0)
+    Kb = tuple(rep(k) for k in K)
+    cost = _relative_cost(rep(head), rep(feet), rep(use), L.repeat(B), T.repeat(B), hh, Kb).reshape(B, G)
+    starts_t, starts_l = [], []
+    cost = cost.clone()
+    for _ in range(n_starts):
+        j = cost.argmin(-1)
+        starts_t.append(T[j])
+        starts_l.append(L[j])
+        # Suppress the chosen cell's neighbourhood (±8° of pitch, a factor 2 of height).
+        near = ((T[None] - T[j][:, None]).abs() < math.radians(8.5)) & (
+            (L[None] - L[j][:, None]).abs() < math.log(2.0)
+        )
+        cost = torch.where(near, torch.full_like(cost, math.inf), cost)
+    return torch.stack(starts_l, -1), torch.stack(starts_t, -1)
+
+
+def _lm_head_feet(head, feet, use, logh, th, hh, tau, K, iters: int):
+    """Batched Levenberg–Marquardt with re-weighting (soft-L1) and a re-estimated pixel scale."""
+    lo_l, hi_l = math.log(HEIGHT_BOUNDS[0]), math.log(HEIGHT_BOUNDS[1])
+    lam = torch.full_like(logh, 1e-2)
+    eye = torch.eye(2, dtype=_F64)
+    for _ in range(iters):
+        p, ok, t_l, t_t, g = _predict_with_tangents(feet, logh, th, hh, K)
+        r = p - head
+        good = use & ok
+        par, perp, g2 = _split(r, g)
+        sigma = _robust_sigma(par, perp, g2, good, tau)
+        z = _whitened_chi2(par, perp, g2, sigma, tau)
+        z_cost = torch.where(ok, z, torch.full_like(z, _Z_BAD))
+        cost = torch.where(use, _soft_l1(z_cost), torch.zeros_like(z)).sum(-1)
+        w = torch.where(good, 1.0 / torch.sqrt(1.0 + z / _SOFT_C2), torch.zeros_like(z))
+        # Whitened residuals and Jacobian columns (2 components per pair).
+        s_par = torch.sqrt(sigma[:, None] ** 2 + tau * tau * g2)
+        s_perp = sigma[:, None].expand_as(s_par)
+        rw = torch.stack([par / s_par, perp / s_perp], -1)  # (B, N, 2)
+        J = []
+        for t in (t_l, t_t):
+            a, b, _ = _split(t, g)
+            J.append(torch.stack([a / s_par, b / s_perp], -1))
+        J = torch.stack(J, -1)  # (B, N, 2, 2): pair, component, parameter
+        Jw = J * w[..., None, None]
+        A = torch.einsum("bnkp,bnkq->bpq", Jw, J)
+        grad = torch.einsum("bnkp,bnk->bp", Jw, rw)
+        diag = torch.diagonal(A, dim1=-2, dim2=-1)
+        M = A + lam[:, None, None] * torch.diag_embed(diag) + 1e-12 * eye
+        step = -torch.linalg.solve(M, grad.unsqueeze(-1)).squeeze(-1)
+        nl = (logh + step[:, 0]).clamp(lo_l, hi_l)
+        nt = (th + step[:, 1]).clamp(_TH_LO, _TH_HI)
+        # Trial cost under the same error model (σ and the head-height directions of this iteration).
+        pn, okn = _predict_heads(feet, nl.exp(), nt, hh, K)
+        parn, perpn, _ = _split(pn - head, g)
+        zn = _whitened_chi2(parn, perpn, g2, sigma, tau)
+        zn = torch.where(okn, zn, torch.full_like(zn, _Z_BAD))
+        cost_n = torch.where(use, _soft_l1(zn), torch.zeros_like(zn)).sum(-1)
+        better = cost_n < cost
+        logh = torch.where(better, nl, logh)
+        th = torch.where(better, nt, th)
+        lam = torch.where(better, (lam / 3.0).clamp_min(1e-9), (lam * 4.0).clamp_max(1e9))
+    return logh, th
+
+
+def _finish_head_feet(head, feet, use, logh, th, hh, tau, K):
+    """Covariance, residual scale, inliers and warnings at the final pose (per camera)."""
+    p, ok, t_l, t_t, g = _predict_with_tangents(feet, logh, th, hh, K)
+    r = p - head
+    good = use & ok
+    par, perp, g2 = _split(r, g)
+    sigma = _robust_sigma(par, perp, g2, good, tau)
+    z = _whitened_chi2(par, perp, g2, sigma, tau)
+    inl = good & (z <= _CHI2_99)
+    s_par = torch.sqrt(sigma[:, None] ** 2 + tau * tau * g2)
+    J = []
+    for t in (t_l, t_t):
+        a, b, _ = _split(t, g)
+        J.append(torch.stack([a / s_par, b / sigma[:, None].expand_as(s_par)], -1))
+    J = torch.stack(J, -1) * inl[..., None, None].to(_F64)
+    A = torch.einsum("bnkp,bnkq->bpq", J, J)
+    h = logh.exp()
+    # Gauss–Newton information of the inliers in (log h, θ) → covariance of (h, θ).
+    Dt = torch.zeros(h.shape[0], 2, 2, dtype=_F64)
+    Dt[:, 0, 0], Dt[:, 1, 1] = h, 1.0
+    cond = torch.linalg.cond(A)
+    cov_lt = torch.linalg.pinv(A)
+    cov = Dt @ cov_lt @ Dt
+    rms = torch.sqrt(
+        torch.where(inl, (r * r).sum(-1), torch.zeros_like(z)).sum(-1) / inl.sum(-1).clamp_min(1)
+    )
+    return h, th, cov, sigma, inl, ok, rms, cond
+
+
+def _warn_pose(h: float, th: float, sd_h: float, sd_t: float, cond: float) -> list[str]:
+    w = []
+    lo, hi = HEIGHT_BOUNDS
+    if h <= lo * 1.01 or h >= hi * 0.99:
+        w.append(f"height {h:.2f} m sits at a bound of the fit ({lo:g}–{hi:g} m): the data do not fix it")
+    if th <= _TH_LO * 1.5 or th >= _TH_HI - 1e-3:
+        w.append(f"pitch {math.degrees(th):.2f}° sits at a bound of the fit (0°–90°)")
+    pd = math.degrees(th)
+    plo, phi = STATED_PITCH_RANGE_DEG
+    if not plo <= pd <= phi:
+        w.append(f"pitch {pd:.1f}° is outside the CityUHK-X stated range {plo:g}°–{phi:g}°")
+    hlo, hhi = STATED_HEIGHT_RANGE
+    if not hlo <= h <= hhi:
+        w.append(f"height {h:.2f} m is outside the CityUHK-X stated range {hlo:g}–{hhi:g} m")
+    if not math.isfinite(cond) or cond > 1e10 or sd_t > math.radians(5.0) or sd_h > 0.25 * h:
+        w.append(
+            f"poorly conditioned: pitch sd {math.degrees(sd_t):.2f}°, height sd {sd_h:.2f} m "
+            "(the points do not constrain the pose well)"
+        )
+    return w
+
+
+def calibrate_head_feet_batch(
+    head: Tensor,
+    feet: Tensor,
+    fu: float | Tensor,
+    fv: float | Tensor,
+    uc: float | Tensor,
+    vc: float | Tensor,
+    *,
+    head_height: float = 1.75,
+    head_height_sd: float = 0.07,
+    valid: Tensor | None = None,
+    n_starts: int = 3,
+    iters: int = 25,
+) -> list[Calibration]:
+    """:func:`calibrate_head_feet` for ``B`` cameras at once (one fit per camera, fitted together).
+
+    Args:
+        head, feet: ``(B, N, 2)`` pixels ``(u, v)``; pad cameras with fewer people and mark the padding
+            in ``valid``.
+        fu, fv, uc, vc: numbers or ``(B,)`` intrinsics, pixels.
+        valid: ``(B, N)`` bool, the pairs to use (default all).
+        Others: as :func:`calibrate_head_feet`.
+
+    Returns:
+        one :class:`Calibration` per camera.
+    """
+    head = _as_points(head, "head", True)
+    feet = _as_points(feet, "feet", True)
+    if head.shape != feet.shape:
+        raise ValueError(f"head, feet: expected one shape, got {tuple(head.shape)} and {tuple(feet.shape)}")
+    B, N, _ = head.shape
+    if not (isinstance(head_height, int | float) and math.isfinite(head_height) and head_height > 0):
+        raise ValueError(f"head_height: expected a positive number of metres, got {head_height!r}")
+    tau = head_height_sd
+    if not (isinstance(tau, int | float) and math.isfinite(tau) and tau >= 0):
+        raise ValueError(f"head_height_sd: expected a non-negative number of metres, got {head_height_sd!r}")
+    if valid is None:
+        valid = torch.ones(B, N, dtype=torch.bool)
+    valid = torch.as_tensor(valid, dtype=torch.bool)
+    if tuple(valid.shape) != (B, N):
+        raise ValueError(f"valid: expected shape {(B, N)}, got {tuple(valid.shape)}")
+    finite = torch.isfinite(head).all(-1) & torch.isfinite(feet).all(-1)
+    upright = head[..., 1] < feet[..., 1]  # the head is above the feet in the image
+    use = valid & finite & upright
+    n_use = use.sum(-1)
+    if bool((n_use < 2).any()):
+        b = int((n_use < 2).nonzero()[0, 0])
+        raise ValueError(
+            f"head/feet: camera {b} has {int(n_use[b])} usable pairs (finite, head above the feet); "
+            "at least 2 are needed, 10 or more for a stable pitch"
+        )
+    # Padded / unusable entries get harmless coordinates (the image centre) so every projection is finite.
+    K = _intrinsics(fu, fv, uc, vc, B)
+    centre = torch.stack([K[2], K[3]], -1)[:, None, :].expand_as(head)
+    below = centre + torch.tensor([0.0, 1.0], dtype=_F64)
+    head_c = torch.where(use[..., None], head, centre)
+    feet_c = torch.where(use[..., None], feet, below)
+    hh, tau = float(head_height), float(tau)
+
+    S = max(1, int(n_starts))
+    l0, t0 = _grid_starts(head_c, feet_c, use, hh, K, S)  # (B, S)
+    rep = lambda x: x.repeat_interleave(S, 0)
+    KS = tuple(rep(k) for k in K)
+    hS, fS, uS = rep(head_c), rep(feet_c), rep(use)
+    lS, tS = _lm_head_feet(hS, fS, uS, l0.reshape(-1), t0.reshape(-1), hh, tau, KS, iters)
+    score = _relative_cost(hS, fS, uS, lS, tS, hh, KS).reshape(B, S)
+    best = score.argmin(-1)
+    pick = torch.arange(B) * S + best
+    logh, th = lS[pick], tS[pick]
+    h, th, cov, sigma, inl, ok, rms, cond = _finish_head_feet(head_c, feet_c, use, logh, th, hh, tau, K)
+
+    out = []
+    for b in range(B):
+        hb, tb = float(h[b]), float(th[b])
+        cb = cov[b]
+        sd_h, sd_t = math.sqrt(max(float(cb[0, 0]), 0.0)), math.sqrt(max(float(cb[1, 1]), 0.0))
+        warns = []
+        nb, nv = int(n_use[b]), int(valid[b].sum())
+        if nv - nb:
+            warns.append(f"{nv - nb} pairs skipped: not finite or head not above the feet")
+        if nb < FEW_PAIRS:
+            warns.append(f"only {nb} pairs: below ~{FEW_PAIRS} pairs the pitch scatters by degrees")
+        above = int((use[b] & ~ok[b]).sum())
+        if above:
+            warns.append(f"{above} pairs have their feet above the fitted horizon (no ground point)")
+        warns += _warn_pose(hb, tb, sd_h, sd_t, float(cond[b]))
+        out.append(
+            Calibration(
+                height=hb,
+                pitch=tb,
+                covariance=cb.clone(),
+                fu=float(K[0][b]),
+                fv=float(K[1][b]),
+                uc=float(K[2][b]),
+                vc=float(K[3][b]),
+                method="head-feet",
+                head_height=hh,
+                head_height_sd=tau,
+                n_pairs=nb,
+                inliers=inl[b][valid[b]].clone(),
+                rms_px=float(rms[b]),
+                warnings=tuple(warns),
+                extra={"sigma_px": float(sigma[b])},
+            )
+        )
+    return out
+
+
+def calibrate_head_feet(
+    head: Tensor,
+    feet: Tensor,
+    fu: float,
+    fv: float,
+    uc: float,
+    vc: float,
+    *,
+    head_height: float = 1.75,
+    head_height_sd: float = 0.07,
+    valid: Tensor | None = None,
+    n_starts: int = 3,
+    iters: int = 25,
+) -> Calibration:
+    r"""Fit one camera's height and pitch to the heads and feet of the people it sees.
+
+    Each pair predicts its head as the image of the point ``head_height`` above its feet's ground point,
+    :math:`{}_I H_W(h - h_0)\, {}_W H_I(h)\, q` (supplement eq. (S6) and its inverse). The fit minimises
+    the soft-L1 cost of the whitened pixel residuals (per-pair error model ``σ² I + τ² g gᵀ``, ``τ =
+    head_height_sd``, ``σ`` the robust pixel scale re-estimated at every step) by Levenberg–Marquardt in
+    ``(log h, θ)`` from the best few cells of a coarse grid over the bounds (height 0.5–100 m, pitch
+    (0°, 90°]). The covariance is the inverse Gauss–Newton information of the inlier pairs under that
+    error model, so it carries both the pixel noise and the spread of head heights.
+
+    Only ``θ`` and ``h / head_height`` are determined by the pairs: the absolute height is as good as the
+    assumed ``head_height`` (its covariance does not include an error of the population's mean head
+    height; a mean off by 5 % scales the height by 5 %).
+
+    Args:
+        head, feet: ``(N, 2)`` pixels ``(u, v)`` (u = column, v = row) of the same people.
+        fu, fv, uc, vc: intrinsics, pixels of the same image.
+        head_height: assumed height of a head above the ground, metres.
+        head_height_sd: prior spread of people's head heights, metres (0.07 by default).
+        valid: ``(N,)`` bool, pairs to use (default all). Pairs with the head not above the feet or
+            non-finite coordinates are skipped with a warning.
+        n_starts: local fits started from distinct grid cells.
+        iters: Levenberg–Marquardt iterations per start.
+
+    Returns:
+        a :class:`Calibration` (``image_size`` None: set it with ``dataclasses.replace``).
+
+    Raises:
+        ValueError: wrong shapes, fewer than 2 usable pairs, non-positive focal lengths or head height.
+    """
+    head = _as_points(head, "head", False)
+    feet = _as_points(feet, "feet", False)
+    v = None if valid is None else torch.as_tensor(valid, dtype=torch.bool)[None]
+    (c,) = calibrate_head_feet_batch(
+        head[None],
+        feet[None],
+        fu,
+        fv,
+        uc,
+        vc,
+        head_height=head_height,
+        head_height_sd=head_height_sd,
+        valid=v,
+        n_starts=n_starts,
+        iters=iters,
+    )
+    return c
+
+
+def predict_heads(calibration: Calibration, feet: Tensor, head_height: float | None = None) -> Tensor:
+    """Image positions of the heads of people standing at ``feet`` ``(N, 2)`` under ``calibration``.
+
+    Returns ``(N, 2)`` pixels; NaN rows where the feet are above the horizon (no ground point).
+    """
+    feet = _as_points(feet, "feet", False)[None]
+    hh = calibration.head_height if head_height is None else head_height
+    if hh is None:
+        hh = 1.75
+    K = _intrinsics(calibration.fu, calibration.fv, calibration.uc, calibration.vc, 1)
+    h = torch.tensor([calibration.height], dtype=_F64)
+    th = torch.tensor([calibration.pitch], dtype=_F64)
+    p, ok = _predict_heads(feet, h, th, float(hh), K)
+    return torch.where(ok[..., None], p, torch.full_like(p, math.nan))[0]
+
+
+# --------------------------------------------------------------------------------------------------
+# Ground points.
+# --------------------------------------------------------------------------------------------------
+
+
+def _normalise(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Hartley normalisation: points ``(N, 2)`` → centred, mean distance √2; returns ``(xn, T)``."""
+    c = x.mean(0)
+    d = (x - c).norm(dim=-1).mean().clamp_min(1e-12)
+    s = math.sqrt(2.0) / d
+    T = torch.tensor([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]], dtype=_F64)
+    return (x - c) * s, T
+
+
+def _dlt(src: Tensor, dst: Tensor) -> Tensor:
+    """Homography ``dst ~ H src`` from ``N ≥ 4`` correspondences (normalised DLT)."""
+    sn, Ts = _normalise(src)
+    dn, Td = _normalise(dst)
+    x, y = sn[:, 0], sn[:, 1]
+    u, v = dn[:, 0], dn[:, 1]
+    o, z = torch.ones_like(x), torch.zeros_like(x)
+    r1 = torch.stack([x, y, o, z, z, z, -u * x, -u * y, -u], -1)
+    r2 = torch.stack([z, z, z, x, y, o, -v * x, -v * y, -v], -1)
+    A = torch.cat([r1, r2], 0)
+    Vh = torch.linalg.svd(A).Vh
+    Hn = Vh[-1].reshape(3, 3)
+    return torch.linalg.solve(Td, Hn @ Ts)
+
+
+def _decompose(G: Tensor, K: Tensor, plan: Tensor):
+    """Pose from an image-from-plan homography with known intrinsics (zero-roll model).
+
+    Returns ``(R, C, axis, mirrored)``: the plan-to-optical rotation, the camera centre and the optical
+    axis in plan coordinates (``z = x × y``), and whether the camera lies below the plan's ``z = 0``
+    plane (a left-handed floor plan: flip its ``y`` and decompose again).
+    """
+    M = torch.linalg.solve(K, G)
+    lam = 2.0 / (M[:, 0].norm() + M[:, 1].norm())
+    hom = torch.cat([plan, torch.ones(plan.shape[0], 1, dtype=_F64)], -1)
+    depth = (M @ hom.T)[2]
+    if float(torch.sign(depth).sum()) < 0:
+        lam = -lam
+    M = M * lam
+    R = torch.stack([M[:, 0], M[:, 1], torch.linalg.cross(M[:, 0], M[:, 1])], -1)
+    U, _, Vh = torch.linalg.svd(R)
+    R = U @ Vh
+    if float(torch.linalg.det(R)) < 0:
+        R = U @ torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=_F64)) @ Vh
+    t = M[:, 2]
+    C = -R.T @ t  # camera centre in plan coordinates (z = x × y)
+    axis = R[2]  # optical axis in plan coordinates
+    mirrored = float(C[2]) < 0
+    return R, C, axis, mirrored
+
+
+def calibrate_ground_points(
+    image_points: Tensor,
+    ground_points: Tensor,
+    fu: float,
+    fv: float,
+    uc: float,
+    vc: float,
+    *,
+    iters: int = 30,
+    pixel_sd_min: float = 0.5,
+) -> Calibration:
+    r"""Fit height and pitch to ``N ≥ 4`` ground points with known metric coordinates in a planar frame.
+
+    The frame (a floor plan) may have any origin, rotation and handedness. The plane homography
+    (normalised DLT) is decomposed with the intrinsics into the camera's rotation and centre
+    (``K⁻¹ G = λ [r₁ r₂ t]``); the pose and the frame's rotation and offset are then refined in pixels
+    by Gauss–Newton/Levenberg–Marquardt on the core's :func:`~sdca_geom.world_to_image` (zero roll, as
+    everywhere in ``sdca_geom``). Exact without noise.
+
+    Args:
+        image_points: ``(N, 2)`` pixels ``(u, v)``.
+        ground_points: ``(N, 2)`` metres in the planar frame.
+        fu, fv, uc, vc: intrinsics, pixels.
+        pixel_sd_min: floor of the pixel noise used for the covariance (a clicked point is not known
+            better than this), pixels.
+
+    Returns:
+        a :class:`Calibration` with ``method="ground-points"``; ``extra`` holds ``roll_deg`` (of the
+        unconstrained decomposition) and ``mirrored``.
+
+    Raises:
+        ValueError: fewer than 4 points, shapes that differ, non-finite values, or (nearly) collinear
+            points.
+    """
+    img = _as_points(image_points, "image_points", False)
+    gp = _as_points(ground_points, "ground_points", False)
+    if img.shape != gp.shape:
+        raise ValueError(
+            f"image_points and ground_points must pair up, got {tuple(img.shape)} and {tuple(gp.shape)}"
+        )
+    N = img.shape[0]
+    if N < 4:
+        raise ValueError(f"ground_points: at least 4 points are needed, got {N}")
+    if not (bool(torch.isfinite(img).all()) and bool(torch.isfinite(gp).all())):
+        raise ValueError("ground_points/image_points: expected finite coordinates")
+    for name, pts in (("ground_points", gp), ("image_points", img)):
+        sv = torch.linalg.svdvals(pts - pts.mean(0))
+        if float(sv[-1]) <= 1e-6 * max(float(sv[0]), 1e-300):
+            raise ValueError(f"{name}: the points are (nearly) collinear; spread them over the ground")
+    Kt = _intrinsics(fu, fv, uc, vc, 1)
+    Km = torch.tensor(
+        [[float(Kt[0]), 0.0, float(Kt[2])], [0.0, float(Kt[1]), float(Kt[3])], [0.0, 0.0, 1.0]], dtype=_F64
+    )
+    plan = gp.clone()
+    R, C, axis, mirrored = _decompose(_dlt(plan, img), Km, plan)
+    if mirrored:
+        plan = plan * torch.tensor([1.0, -1.0], dtype=_F64)
+        R, C, axis, _ = _decompose(_dlt(plan, img), Km, plan)
+    roll = math.degrees(math.asin(max(-1.0, min(1.0, float(R[0, 2])))))
+    height0 = float(C[2])
+    pitch0 = math.asin(max(-1.0, min(1.0, -float(axis[2]))))
+    fwd = axis[:2] / axis[:2].norm().clamp_min(1e-12)
+    phi0 = math.atan2(-float(fwd[1]), float(fwd[0]))
+    c, s = math.cos(phi0), math.sin(phi0)
+    Rot = torch.tensor([[c, -s], [s, c]], dtype=_F64)
+    t0 = -(Rot @ C[:2])
+    params = torch.tensor(
+        [
+            math.log(min(max(height0, HEIGHT_BOUNDS[0]), HEIGHT_BOUNDS[1])),
+            min(max(pitch0, _TH_LO), _TH_HI),
+            phi0,
+            float(t0[0]),
+            float(t0[1]),
+        ],
+        dtype=_F64,
+    )
+
+    def project(p: Tensor) -> tuple[Tensor, Tensor]:
+        # p: (5,) or per point (N, 5) = (log h, θ, φ, tx, ty); world = Rot(φ) plan + t.
+        q = p.expand(N, 5)
+        cph, sph = torch.cos(q[:, 2]), torch.sin(q[:, 2])
+        wx = cph * plan[:, 0] - sph * plan[:, 1] + q[:, 3]
+        wy = sph * plan[:, 0] + cph * plan[:, 1] + q[:, 4]
+        K = tuple(k.expand(N) for k in Kt)
+        uv, front = world_to_image(torch.stack([wx, wy], -1)[:, None], q[:, 0].exp(), q[:, 1], *K)
+        return uv[:, 0], front[:, 0]
+
+    def residuals_and_jacobian(p: Tensor) -> tuple[Tensor, Tensor]:
+        # Each point gets its own copy of the parameters: one reverse pass per image coordinate.
+        with torch.enable_grad():
+            q = p.detach()[None].expand(N, 5).clone().requires_grad_(True)
+            uv, _ = project(q)
+            du = torch.autograd.grad(uv[:, 0].sum(), q, retain_graph=True)[0]
+            dv = torch.autograd.grad(uv[:, 1].sum(), q)[0]
+        r = uv.detach() - img
+        return r.reshape(-1), torch.stack([du, dv], 1).reshape(2 * N, 5)
+
+    def cost(p: Tensor) -> float:
+        uv, front = project(p)
+        if not bool(front.all()):
+            return math.inf
+        return float(((uv - img) ** 2).sum())
+
+    lam = 1e-3
+    lo = torch.tensor([math.log(HEIGHT_BOUNDS[0]), _TH_LO, -math.inf, -math.inf, -math.inf], dtype=_F64)
+    hi = torch.tensor([math.log(HEIGHT_BOUNDS[1]), _TH_HI, math.inf, math.inf, math.inf], dtype=_F64)
+    cur = cost(params)
+    for _ in range(iters):
+        r, J = residuals_and_jacobian(params)
+        A, gvec = J.T @ J, J.T @ r
+        damped = A + lam * torch.diag(torch.diagonal(A)) + 1e-12 * torch.eye(5, dtype=_F64)
+        step = -torch.linalg.solve(damped, gvec)
+        new = torch.maximum(torch.minimum(params + step, hi), lo)
+        cn = cost(new)
+        if cn < cur:
+            params, cur, lam = new, cn, max(lam / 3.0, 1e-12)
+            if float(step.abs().max()) < 1e-13:
+                break
+        else:
+            lam = min(lam * 4.0, 1e12)
+    r, J = residuals_and_jacobian(params)
+    M = 2 * N
+    dof = M - 5
+    s2 = float((r * r).sum()) / dof if dof > 0 else 0.0
+    s2 = max(s2, pixel_sd_min**2)
+    cov5 = s2 * torch.linalg.pinv(J.T @ J)
+    h = float(params[0].exp())
+    D = torch.diag(torch.tensor([h, 1.0], dtype=_F64))
+    cov = D @ cov5[:2, :2] @ D
+    rms = math.sqrt(float((r * r).sum()) / N)
+    sd_h, sd_t = math.sqrt(max(float(cov[0, 0]), 0.0)), math.sqrt(max(float(cov[1, 1]), 0.0))
+    warns = []
+    if N == 4:
+        warns.append("only 4 points: the fit is exact and the uncertainty rests on the 0.5 px floor")
+    if abs(roll) > 2.0:
+        warns.append(f"the points imply a camera roll of {roll:.1f}°; the zero-roll fit shows it in rms_px")
+    warns += _warn_pose(h, float(params[1]), sd_h, sd_t, float(torch.linalg.cond(J.T @ J)))
+    return Calibration(
+        height=h,
+        pitch=float(params[1]),
+        covariance=cov,
+        fu=float(Kt[0]),
+        fv=float(Kt[1]),
+        uc=float(Kt[2]),
+        vc=float(Kt[3]),
+        method="ground-points",
+        n_pairs=N,
+        inliers=torch.ones(N, dtype=torch.bool),
+        rms_px=rms,
+        warnings=tuple(warns),
+        extra={"roll_deg": roll, "mirrored": bool(mirrored)},
+    )
