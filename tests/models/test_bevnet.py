@@ -3,13 +3,16 @@ calls into sdca_geom, ablations, teacher forcing, gradients, one optimisation st
 
 from __future__ import annotations
 
+import copy
 import math
+from pathlib import Path
 
 import pytest
 import torch
 
 import sdca_geom
 from sdca_models.network.bevnet import (
+    ABLATIONS,
     BRANCHES,
     DEFAULT_HEAD_PLANES,
     PRESETS,
@@ -23,10 +26,13 @@ from sdca_models.network.bevnet import (
     bevnet_config,
     build_bevnet,
     density,
+    mean_fuse,
 )
 from sdca_models.network.losses import bevnet_loss
 
 H, W = 64, 96  # image size of the fast tests; stride-8 features are 8 x 12
+REPO = Path(__file__).resolve().parents[2]
+PAPER_HEAD_PLANES = (1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8)  # §4.3
 
 
 def nparams(m) -> int:
@@ -90,7 +96,7 @@ def warp_spy():
 def reference_bev_map(net, image, camera, teacher, bev_size):
     """BEV-Net's BEV map computed by hand from its submodules: pose, IV encoders, ``sdca_geom.bev_warp``
     with the stride-8 intrinsics written out (CityUHK-X FoV 57.7° x 44.6° without a camera), the
-    attention over the paper's planes 1.1 ... 1.8 m (or the single plane), the BEV decoder."""
+    attention (or the mean) over the paper's planes 1.1 ... 1.8 m, or the single plane, the BEV decoder."""
     Hi, Wi = image.shape[-2:]
     height, pitch = net.pose(image)
     if camera is None:
@@ -103,9 +109,15 @@ def reference_bev_map(net, image, camera, teacher, bev_size):
     size = (bev_size[0] // 8, bev_size[1] // 8)
     parts = []
     if net.head is not None:
-        planes = (1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8) if net.config.group_transform else (1.75,)
+        cfg = net.config
+        planes = PAPER_HEAD_PLANES if cfg.group_transform else (cfg.single_head_plane,)
         warped = sdca_geom.bev_warp(net.head(image)[0], h, p, *intr, plane_heights=planes, bev_size=size)
-        parts.append(net.attention(warped)[0] if len(planes) > 1 else warped[:, 0])
+        if len(planes) == 1:
+            parts.append(warped[:, 0])
+        elif cfg.plane_fusion == "mean":
+            parts.append(sum(warped[:, i] for i in range(len(planes))) / len(planes))
+        else:
+            parts.append(net.attention(warped)[0])
     if net.feet is not None:
         feet = net.feet(image)[0]
         parts.append(sdca_geom.bev_warp(feet, h, p, *intr, plane_heights=(0.0,), bev_size=size)[:, 0])
@@ -221,6 +233,18 @@ class TestAttention:
         logits = torch.randn(1, 3, 2, 3, dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(lambda a, b: attention_fuse(a, b)[0], (planes, logits))
 
+    def test_mean_fuse(self):
+        # The "no attention" fusion: the plain average of the planes, weights 1/M; the same as the
+        # attention's fusion with equal logits.
+        g = torch.Generator().manual_seed(2)
+        planes = torch.randn(2, 3, 4, 2, 5, generator=g, dtype=torch.float64)
+        fused, w = mean_fuse(planes)
+        torch.testing.assert_close(fused, (planes[:, 0] + planes[:, 1] + planes[:, 2]) / 3)
+        assert w.shape == (2, 3, 2, 5) and torch.all(w == 1 / 3)
+        fused_att, w_att = attention_fuse(planes, torch.zeros(2, 3, 2, 5, dtype=torch.float64))
+        torch.testing.assert_close(fused, fused_att)
+        torch.testing.assert_close(w, w_att)
+
     def test_shared_vs_per_plane(self):
         shared = PlaneAttention(8, (4, 4), 5, shared=True)
         per = PlaneAttention(8, (4, 4), 5, shared=False)
@@ -300,8 +324,9 @@ class TestBEVTransform:
             ({"use_head": False}, True, False, None),
             ({"use_feet": False}, False, False, None),
             ({"group_transform": False}, True, False, None),
+            ({"group_transform": False, "single_head_plane": 1.5675}, False, False, None),
         ],
-        ids=["fov", "camera", "teacher", "bev-size", "feet-only", "head-only", "no-group"],
+        ids=["fov", "camera", "teacher", "bev-size", "feet-only", "head-only", "no-group", "1.5675"],
     )
     def test_forward_equals_the_hand_written_warp(self, overrides, with_camera, teacher, bev_size):
         # The forward through sdca_geom's GroundCamera.from_fov / GroupBEVTransform / BEVTransform
@@ -369,6 +394,8 @@ class TestAblations:
             BEVNetConfig(iv_decoder=((8,), (8, 4, 4)))
         with pytest.raises(ValueError, match="init_pitch"):
             BEVNetConfig(init_pitch=2.0)
+        with pytest.raises(ValueError, match="plane_fusion must be one of"):
+            BEVNetConfig(plane_fusion="max")
 
     def test_config_roundtrip(self):
         cfg = bevnet_config("bevnet-small", use_feet=False)
@@ -378,6 +405,97 @@ class TestAblations:
         assert BEVNetConfig.from_dict(d_lists) == cfg
         with pytest.raises(ValueError, match="unknown"):
             BEVNetConfig.from_dict({"nope": 1})
+
+
+def _ablation_file(name: str) -> Path:
+    return REPO / "configs" / "ablations" / f"{name}.toml"
+
+
+class TestAblationConfigs:
+    """``configs/ablations/*.toml``: bevnet-small with one :data:`ABLATIONS` entry each; every one builds,
+    does what its name says, and trains one step."""
+
+    def test_files_are_bevnet_small_with_the_ablation(self):
+        from sdca_models.training.config import read_config_file
+
+        base = read_config_file(REPO / "configs" / "bevnet-small.toml")
+        files = sorted((REPO / "configs" / "ablations").glob("*.toml"))
+        assert sorted(f.stem for f in files) == sorted(ABLATIONS)
+        for f in files:
+            data = read_config_file(f)
+            assert data["model"].pop("arch") == ABLATIONS[f.stem], f.name
+            assert data.pop("out_dir") == f"runs/bevnet-small-{f.stem}", f.name
+            expected = copy.deepcopy(base)
+            del expected["out_dir"]
+            assert data == expected, f"{f.name}: differs from configs/bevnet-small.toml beyond model.arch"
+
+    def test_the_ablations(self):
+        # What each name promises, written out independently of ABLATIONS.
+        assert ABLATIONS == {
+            "feet-only": {"use_head": False},
+            "head-only": {"use_feet": False},
+            "no-group-1.5675m": {"group_transform": False, "single_head_plane": 1.5675},
+            "no-group-1.75m": {"group_transform": False, "single_head_plane": 1.75},
+            "no-attention": {"plane_fusion": "mean"},
+        }
+
+    @pytest.mark.slow
+    @pytest.mark.parametrize("name", sorted(ABLATIONS))
+    def test_builds_and_trains_one_step(self, name, warp_spy):
+        from sdca_models.training.config import load_config
+
+        cfg = load_config(_ablation_file(name))
+        assert cfg.model.preset == "bevnet-small"
+        torch.manual_seed(0)
+        net = build_bevnet(cfg.model.preset, pose_dropout=0.0, **cfg.model.arch).train()
+        batch, cam = make_batch(2, seed=4), make_camera(2, seed=4)
+        groups = {k: sum(p.numel() for p in ps) for k, ps in net.parameter_groups().items()}
+        out = net(batch["image"], cam, return_attention=True)
+        c = (net.head or net.feet).out_channels
+
+        # The ablated part is gone (no parameters, no output) and what is left is as named.
+        if name == "feet-only":
+            assert net.head is None and net.head_transform is None and net.attention is None
+            assert "head" not in groups and not any(k.startswith("head.") for k in net.state_dict())
+            assert "head_map" not in out and "attention" not in out
+            assert [call["planes"] for call in warp_spy] == [(0.0,)]
+            assert net.bev_decoder.body[0].in_channels == c
+        elif name == "head-only":
+            assert net.feet is None and net.feet_transform is None
+            assert "feet" not in groups and not any(k.startswith("feet.") for k in net.state_dict())
+            assert "feet_map" not in out
+            assert [call["planes"] for call in warp_spy] == [PAPER_HEAD_PLANES]
+            assert net.bev_decoder.body[0].in_channels == c
+        elif name.startswith("no-group-"):
+            plane = float(name.removeprefix("no-group-").removesuffix("m"))
+            assert net.attention is None and "attention" not in out
+            assert [call["planes"] for call in warp_spy] == [(plane,), (0.0,)]  # head, then feet
+            assert groups["bev"] == nparams(net.bev_decoder)
+        else:  # no-attention: the eight planes, uniform weights, no attention parameters
+            assert name == "no-attention" and net.attention is None
+            assert [call["planes"] for call in warp_spy] == [PAPER_HEAD_PLANES, (0.0,)]
+            assert torch.equal(out["attention"], torch.full((2, 8, H // 8, W // 8), 1 / 8))
+            assert groups["bev"] == nparams(net.bev_decoder)
+        with torch.no_grad():  # the BEV map is the hand-written one (eval: BatchNorm statistics fixed)
+            net.eval()
+            ref = reference_bev_map(net, batch["image"], cam, False, (H, W))
+            torch.testing.assert_close(net(batch["image"], cam)["bev_map"], ref, rtol=1e-5, atol=1e-5)
+            net.train()
+
+        # Forward + backward + one optimiser step: finite gradients for every parameter, every parameter
+        # moves, the loss on the batch goes down.
+        opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+        before = [p.detach().clone() for p in net.parameters()]
+        loss0 = bevnet_loss(net(batch["image"], cam), batch)["loss"]
+        opt.zero_grad()
+        loss0.backward()
+        for pname, p in net.named_parameters():
+            assert p.grad is not None and torch.isfinite(p.grad).all(), pname
+        opt.step()
+        assert all(not torch.equal(a, b) for a, b in zip(before, net.parameters(), strict=True))
+        with torch.no_grad():
+            loss1 = bevnet_loss(net(batch["image"], cam), batch)["loss"]
+        assert torch.isfinite(loss1) and loss1 < loss0
 
 
 class TestParameterGroups:
@@ -525,6 +643,16 @@ def test_model_info_command(capsys):
     assert main(["model-info", "--preset", "bevnet-tiny", "--no-group"]) == 0
     assert "bev.attention" not in capsys.readouterr().out
     assert main(["model-info", "--preset", "nope"]) == 2
+    # A named ablation: its fields in the printed config, its part absent from the counts.
+    assert main(["model-info", "--preset", "bevnet-tiny", "--ablation", "no-attention", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["config"]["plane_fusion"] == "mean" and "bev.attention" not in info["parameters"]
+    assert main(["model-info", "--preset", "bevnet-tiny", "--ablation", "no-group-1.5675m", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["config"]["single_head_plane"] == 1.5675 and info["config"]["group_transform"] is False
+    capsys.readouterr()
+    assert main(["model-info", "--ablation", "no-heads"]) == 2
+    assert "--ablation: expected one of feet-only" in capsys.readouterr().err
 
 
 def test_with_the_data_layer_batch():

@@ -15,6 +15,9 @@ Branches (``docs/model.md`` has the figure-free description and every design dec
   self-attention fusion of the head planes (:class:`PlaneAttention`, softmax across planes, §4.3); and
   the BEV decoder on the concatenated head + feet BEV features.
 
+The ablations of Table 1, and "no attention" (the mean over the head planes), are :class:`BEVNetConfig`
+fields, named in :data:`ABLATIONS`.
+
 All heatmaps the network outputs are *magnified*: ``M̂ ≈ m·M`` with ``m =``
 :data:`~sdca_models.network.losses.MAGNIFICATION` as in the loss (11); divide by ``m`` (:func:`density`)
 to get people per pixel.
@@ -41,8 +44,10 @@ from sdca_models.network.backbones import (
 from sdca_models.network.losses import MAGNIFICATION
 
 __all__ = [
+    "ABLATIONS",
     "BRANCHES",
     "DEFAULT_HEAD_PLANES",
+    "PLANE_FUSIONS",
     "PRESETS",
     "BEVNet",
     "BEVNetConfig",
@@ -54,6 +59,7 @@ __all__ = [
     "bevnet_config",
     "build_bevnet",
     "density",
+    "mean_fuse",
 ]
 
 #: Head plane heights of the group BEV-Transform (paper §4.3), metres: sdca_geom's, defined there once.
@@ -61,6 +67,8 @@ DEFAULT_HEAD_PLANES: tuple[float, ...] = sdca_geom.HEAD_PLANE_HEIGHTS
 #: The branches (parameter groups) of the staged training recipe, in this order everywhere: the keys
 #: of :meth:`BEVNet.branches` and the names a training stage may list.
 BRANCHES: tuple[str, ...] = ("head", "feet", "pose", "bev")
+#: Fusions of the head planes: ``attention`` (§4.3) or ``mean`` (the "no attention" ablation).
+PLANE_FUSIONS: tuple[str, ...] = ("attention", "mean")
 #: Stride of the IV encoder; the BEV feature map has the same stride relative to the BEV heatmap.
 STRIDE = 8
 
@@ -87,6 +95,8 @@ class BEVNetConfig:
             ``single_head_plane`` (Table 1 "No group transf."; no fusion then).
         head_planes: plane heights (m) of the group BEV-Transform.
         single_head_plane: the head plane height (m) without the group transform.
+        plane_fusion: how the head planes are fused: ``"attention"`` (§4.3, learned per-pixel softmax
+            weights) or ``"mean"`` (the "no attention" ablation: uniform weights ``1/M``, no parameters).
         teacher_forcing: warp with the ground-truth pose of the camera passed to ``forward`` instead
             of the predicted one (can be overridden per call).
         min_height: lower bound (m) of the predicted camera height (above the highest head plane).
@@ -110,6 +120,7 @@ class BEVNetConfig:
     group_transform: bool = True
     head_planes: tuple[float, ...] = DEFAULT_HEAD_PLANES
     single_head_plane: float = 1.75
+    plane_fusion: str = "attention"
     teacher_forcing: bool = False
     min_height: float = 2.0
     init_height: float = 8.0
@@ -141,6 +152,10 @@ class BEVNetConfig:
             )
         if not (sdca_geom.PITCH_MIN < self.init_pitch < sdca_geom.PITCH_MAX):
             raise ValueError(f"BEVNetConfig.init_pitch must lie in (PITCH_MIN, pi/2), got {self.init_pitch}")
+        if self.plane_fusion not in PLANE_FUSIONS:
+            raise ValueError(
+                f"BEVNetConfig.plane_fusion must be one of {PLANE_FUSIONS}, got {self.plane_fusion!r}"
+            )
         if self.output_activation not in ("none", "relu"):
             raise ValueError(
                 f"BEVNetConfig.output_activation must be 'none' or 'relu', got {self.output_activation!r}"
@@ -195,6 +210,19 @@ PRESETS: dict[str, BEVNetConfig] = {
 }
 
 
+#: The ablations as :class:`BEVNetConfig` overrides on any preset: Table 1's "Feet only", "Head only"
+#: and "No group transf." (one head plane; at 1.5675 m as in the authors' code, and at 1.75 m), and
+#: "no attention" (the head planes' mean). ``configs/ablations/NAME.toml`` is
+#: ``configs/bevnet-small.toml`` with ``ABLATIONS[NAME]`` as its ``[model.arch]``.
+ABLATIONS: dict[str, dict[str, object]] = {
+    "feet-only": {"use_head": False},
+    "head-only": {"use_feet": False},
+    "no-group-1.5675m": {"group_transform": False, "single_head_plane": 1.5675},
+    "no-group-1.75m": {"group_transform": False, "single_head_plane": 1.75},
+    "no-attention": {"plane_fusion": "mean"},
+}
+
+
 def bevnet_config(preset: str = "bevnet", **overrides) -> BEVNetConfig:
     """The configuration of ``preset`` with fields replaced by ``overrides``.
 
@@ -226,8 +254,8 @@ class ConvDecoder(nn.Module):
     3x3 conv + BN + ReLU layers (stride 1) at the input resolution, then per up width a 4x4 transposed
     conv of stride 2 (exactly doubles the size) + BN + ReLU and a 3x3 conv + BN + ReLU, and a last 4x4
     transposed conv of stride 2 straight to one channel (supplement: conv stride 1, deconv stride 2;
-    three deconvs undo the encoder's stride 8). No conv runs at full resolution: on a CPU a
-    full-resolution conv + BN stage costs more than the whole rest of a narrow decoder.
+    three deconvs undo the encoder's stride 8). No conv runs at full resolution, where a conv + BN stage
+    would cost the most (``docs/model.md``, decision 3).
     """
 
     def __init__(self, in_channels: int, stem: Sequence[int], up: Sequence[int], activation: str = "none"):
@@ -332,6 +360,19 @@ def attention_fuse(planes: Tensor, logits: Tensor) -> tuple[Tensor, Tensor]:
     return (planes * w).sum(dim=1), w.squeeze(2)
 
 
+def mean_fuse(planes: Tensor) -> tuple[Tensor, Tensor]:
+    """The planes' mean, the "no attention" ablation: :func:`attention_fuse` with uniform weights.
+
+    Args:
+        planes: BEV features per plane ``(B, M, C, H, W)``.
+
+    Returns:
+        ``(fused (B, C, H, W), weights (B, M, H, W))``, every weight ``1 / M``.
+    """
+    B, M, _, H, W = planes.shape
+    return planes.mean(dim=1), planes.new_full((B, M, H, W), 1.0 / M)
+
+
 class PlaneAttention(nn.Module):
     """Three 3x3 conv layers per plane → one logit map per plane → :func:`attention_fuse`.
 
@@ -384,9 +425,9 @@ class BEVNet(nn.Module):
     ablations), ``pose`` (:class:`PoseBranch`), ``head_transform``
     (:class:`sdca_geom.GroupBEVTransform` onto the head planes) and ``feet_transform``
     (:class:`sdca_geom.BEVTransform` onto the ground), each with its IV branch; ``attention``
-    (:class:`PlaneAttention`, only with the head branch and more than one head plane) and
-    ``bev_decoder`` (:class:`ConvDecoder`). The transforms hold no parameters or buffers: the state
-    dict is that of the branches.
+    (:class:`PlaneAttention`, only with the head branch, more than one head plane and
+    ``plane_fusion="attention"``) and ``bev_decoder`` (:class:`ConvDecoder`). The transforms hold no
+    parameters or buffers: the state dict is that of the branches.
 
     Example:
         >>> net = build_bevnet("bevnet-tiny")
@@ -409,7 +450,7 @@ class BEVNet(nn.Module):
         self.feet_transform = sdca_geom.BEVTransform(0.0) if cfg.use_feet else None
         self.attention = (
             PlaneAttention(c, cfg.attention, len(self.head_planes), cfg.attention_shared)
-            if cfg.use_head and len(self.head_planes) > 1
+            if cfg.use_head and len(self.head_planes) > 1 and cfg.plane_fusion == "attention"
             else None
         )
         bev_in = c * (int(cfg.use_head) + int(cfg.use_feet))
@@ -510,7 +551,8 @@ class BEVNet(nn.Module):
             dict with ``head_map``, ``feet_map`` ``(B, 1, H, W)`` (only the present branches), ``bev_map``
             ``(B, 1, H_B, W_B)`` — all magnified (≈ m × people per pixel) — the predicted ``height``
             (m) and ``pitch`` (rad) ``(B,)``, and with ``return_attention`` ``attention`` ``(B, M, H_B/8,
-            W_B/8)`` (softmax weights over the ``M`` head planes; absent with a single plane).
+            W_B/8)`` (the weights over the ``M`` head planes, summing to 1 at each pixel: the attention's
+            softmax, or ``1/M`` with ``plane_fusion="mean"``; absent with a single plane).
         """
         teacher = self.config.teacher_forcing if teacher_forcing is None else bool(teacher_forcing)
         H_B, W_B = self._check(image, camera, teacher, bev_size)
@@ -530,12 +572,13 @@ class BEVNet(nn.Module):
         bev_parts = []
         if head_transform is not None:
             planes = head_transform(feats["head"], cam)  # (B, M, C, H_B/8, W_B/8)
-            if self.attention is not None:
-                head_bev, weights = self.attention(planes)
+            if len(self.head_planes) == 1:
+                head_bev = planes[:, 0]
+            else:
+                fuse = self.attention if self.attention is not None else mean_fuse
+                head_bev, weights = fuse(planes)
                 if return_attention:
                     out["attention"] = weights
-            else:
-                head_bev = planes[:, 0]
             bev_parts.append(head_bev)
         if feet_transform is not None:
             bev_parts.append(feet_transform(feats["feet"], cam))
