@@ -1,22 +1,22 @@
-r"""The multi-task loss of BEV-Net (paper §4.4).
+r"""The multi-task loss of BEV-Net (paper §4.4, eqs. 11-13).
 
 For each heatmap ``i ∈ {head, feet, BEV}`` with network output :math:`\hat M_i` (magnified) and ground
 truth :math:`M_i` (people per pixel, not magnified):
 
 .. math::
     L_i = \mathrm{MSE}(\hat M_i, m M_i) + \alpha\, \mathrm{MSE}\big(g(\hat M_i / m),\ g(M_i)\big),
-    \qquad g(A) = \textstyle\sum_{u,v} A_{u,v},
+    \qquad g(A) = \textstyle\sum_{u,v} A_{u,v},   \qquad (11)
 
-with ``m = 100`` and ``α = 1.25e-6``; the first MSE is the mean over every pixel of the batch, the second
-the mean over the images of the squared count error. The pose loss is
+with ``m =`` :data:`MAGNIFICATION` ``= 100`` and ``α = 1.25e-6``; the first MSE is the mean over every
+pixel of the batch, the second the mean over the images of the squared count error. The pose loss is
 
 .. math:: L_\text{pose} = \lambda_\text{angle} \overline{(\hat\theta - \theta)^2}
-          + \lambda_\text{height} \overline{(\hat h - h)^2}
+          + \lambda_\text{height} \overline{(\hat h - h)^2}   \qquad (12)
 
 (means over the batch; radians and metres), and the total
 
 .. math:: L = \lambda_\text{BEV} L_\text{BEV} + \lambda_\text{head} L_\text{head}
-          + \lambda_\text{feet} L_\text{feet} + \lambda_\text{pose} L_\text{pose}
+          + \lambda_\text{feet} L_\text{feet} + \lambda_\text{pose} L_\text{pose}   \qquad (13)
 
 with the paper's ``λ_BEV = 8``, ``λ_head = λ_feet = 1``, ``λ_angle = 2``, ``λ_height = 0.02`` and
 ``λ_pose = 1`` (the paper has no weight on ``L_pose``; it is here so a stage can switch the term off).
@@ -64,7 +64,7 @@ LOSS_TERMS: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class LossWeights:
-    """Every constant of the loss (paper §4.4 defaults)."""
+    """Every constant of the loss, eqs. (11)-(13) (paper §4.4 defaults)."""
 
     magnification: float = MAGNIFICATION
     alpha: float = 1.25e-6
@@ -100,7 +100,8 @@ def _check_pair(pred: Tensor, target: Tensor, name: str) -> None:
 def heatmap_loss(
     pred: Tensor, target: Tensor, magnification: float = MAGNIFICATION, alpha: float = 1.25e-6
 ) -> tuple[Tensor, Tensor, Tensor]:
-    r"""``L_i`` of one heatmap: :math:`\mathrm{MSE}(\hat M, mM) + \alpha\,\mathrm{MSE}(g(\hat M/m), g(M))`.
+    r"""``L_i`` of one heatmap, eq. (11):
+    :math:`\mathrm{MSE}(\hat M, mM) + \alpha\,\mathrm{MSE}(g(\hat M/m), g(M))`.
 
     Args:
         pred: magnified prediction :math:`\hat M` ``(B, 1, H, W)`` (any ``(B, ...)``).
@@ -127,7 +128,7 @@ def pose_loss(
     lambda_angle: float = 2.0,
     lambda_height: float = 0.02,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    r"""``L_pose = λ_angle mean((θ̂ − θ)²) + λ_height mean((ĥ − h)²)``; all inputs ``(B,)``, rad and m.
+    r"""``L_pose = λ_angle mean((θ̂ − θ)²) + λ_height mean((ĥ − h)²)``, eq. (12); inputs ``(B,)``, rad and m.
 
     Returns:
         ``(L_pose, angle MSE (rad²), height MSE (m²))``.
@@ -146,7 +147,7 @@ def pose_loss(
 def bevnet_loss(
     outputs: Mapping[str, Tensor], batch: Mapping[str, Tensor], weights: LossWeights | None = None
 ) -> dict[str, Tensor]:
-    """The total loss of BEV-Net and every term, each a 0-d tensor (keys :data:`LOSS_TERMS`).
+    """The total loss of BEV-Net, eq. (13), and every term, each a 0-d tensor (keys :data:`LOSS_TERMS`).
 
     Args:
         outputs: :meth:`BEVNet.forward`'s dict: magnified ``bev_map``, ``head_map``,
