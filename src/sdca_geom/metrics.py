@@ -76,6 +76,12 @@ def chamfer_distance(pred: Tensor, gt: Tensor, empty_distance: float = EMPTY_DIS
 
     Returns:
         0-d tensor in the dtype of the points.
+
+    Example:
+        >>> a = torch.tensor([[0.0, 0.0], [1.0, 0.0]])
+        >>> b = torch.tensor([[0.0, 1.0]])
+        >>> round(float(chamfer_distance(a, b)), 6)  # (1 + √2) / 2 + 1
+        2.207107
     """
     _check_set(pred, "pred")
     _check_set(gt, "gt")
@@ -100,6 +106,12 @@ def mask_iou(pred_mask: Tensor, gt_mask: Tensor) -> Tensor:
 
     Returns:
         ``(B,)`` float64 in ``[0, 1]``; empty for an empty batch.
+
+    Example:
+        >>> a = torch.tensor([[True, True, False, False], [False, False, False, False]])
+        >>> b = torch.tensor([[False, True, True, False], [False, False, False, False]])
+        >>> mask_iou(a, b).tolist()  # one pixel of three; both empty
+        [0.3333333333333333, 1.0]
     """
     check_tensor(pred_mask, "pred_mask", ["B", "..."], dtype="bool")
     check_tensor(gt_mask, "gt_mask", ["B", "..."], dtype="bool")
@@ -349,9 +361,14 @@ class SDCAAccumulator:
     size, so the mean of per-image MSEs is the pixel-wise MSE over the set).
 
     Example:
+        >>> from sdca_geom import render_heatmap
+        >>> target = render_heatmap(torch.tensor([[[10.0, 12.0]], [[20.0, 5.0]]]), (32, 32))
+        >>> pred = target.roll(1, dims=-1)  # every person one BEV pixel to the right
         >>> acc = SDCAAccumulator()
-        >>> acc.update(evaluate_sdca(pred, target, camera), ids=["s001/0", "s001/1"])  # doctest: +SKIP
-        >>> acc.compute()["chamfer"]  # doctest: +SKIP
+        >>> acc.update(evaluate_sdca(pred, target, scale=0.1), ids=["s001/0", "s001/1"])
+        >>> means = acc.compute()
+        >>> means["num_images"], round(means["chamfer"], 6)  # 0.1 m each way
+        (2, 0.2)
     """
 
     KEYS = (

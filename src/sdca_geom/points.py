@@ -151,6 +151,15 @@ def image_to_world(
     Returns:
         ``(xy, in_front)``: ``(B, N, 2)`` world metres and ``(B, N)`` bool, True where the pixel's ray
         meets the plane in front of the camera (for the ground: pixels below the horizon).
+
+    Example:
+        >>> cam = (5.0, torch.tensor([0.5], dtype=torch.float64), 400.0, 400.0, 256.0, 192.0)
+        >>> uv = torch.tensor([[[256.0, 192.0], [300.0, -400.0]]], dtype=torch.float64)
+        >>> xy, in_front = image_to_world(uv, *cam)
+        >>> in_front.tolist()  # the second pixel is above the horizon
+        [[True, False]]
+        >>> torch.allclose(world_to_image(xy[:, :1], *cam)[0], uv[:, :1])
+        True
     """
     pts, cam = _points_and_camera(points, height, pitch, fu, fv, uc, vc, plane_height, inverse=True)
     return _apply(_h._WHI(*cam[1:]), pts)

@@ -88,6 +88,14 @@ def risk_map(bev_map: Tensor, scale: float | Tensor, safe_distance: float = 1.5)
 
     Returns:
         ``(B, 1, H, W)`` in the dtype of ``bev_map``; non-negative where ``bev_map`` is.
+
+    Example:
+        >>> from sdca_geom import render_heatmap
+        >>> people = torch.tensor([[[20.0, 20.0], [30.0, 20.0]]], dtype=torch.float64)
+        >>> m = render_heatmap(people, (40, 64), sigma=1.0)
+        >>> r = risk_map(m, scale=0.1)  # d0 = 1.5 m is 15 px: the two are 10 px (1 m) apart
+        >>> round(float(r[0, 0, 20, 20]), 6), round(float(r[0, 0, 20, 55]), 6)
+        (2.0, 0.0)
     """
     _check_map(bev_map, "bev_map")
     d0 = _check_distance(safe_distance)
@@ -217,6 +225,11 @@ def violating_pairs(
     Returns:
         ``(pairs, distances)``: ``(P, 2)`` int64 indices ``i < j`` in lexicographic order and ``(P,)``
         distances in metres; a list of such tuples for a sequence input.
+
+    Example:
+        >>> pairs, dist = violating_pairs(torch.tensor([[0.0, 0.0], [1.0, 0.0], [5.0, 0.0]]))
+        >>> pairs.tolist(), dist.tolist()
+        ([[0, 1]], [1.0])
     """
     d0 = _check_distance(safe_distance)
     if not isinstance(world_points, Tensor):
