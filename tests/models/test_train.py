@@ -538,16 +538,21 @@ def test_every_public_name_of_the_training_room_is_used():
     import importlib
     import pkgutil
     import re
+    from collections import Counter
 
     import sdca_models.training as room
 
-    texts = [p.read_text() for d in ("src", "tests", "benchmarks") for p in (REPO / d).rglob("*.py")]
+    words = Counter(
+        w
+        for d in ("src", "tests", "benchmarks")
+        for p in (REPO / d).rglob("*.py")
+        for w in re.findall(r"\w+", p.read_text())
+    )
     unused = []
     for info in pkgutil.iter_modules(room.__path__):
         module = importlib.import_module(f"sdca_models.training.{info.name}")
         for name in getattr(module, "__all__", ()):
-            word = re.compile(rf"\b{re.escape(name)}\b")
-            if sum(len(word.findall(t)) for t in texts) <= 2:  # the definition and the __all__ entry
+            if words[name] <= 2:  # the definition and the __all__ entry
                 unused.append(f"{info.name}.{name}")
     assert unused == []
 
