@@ -454,6 +454,12 @@ def _lm_head_feet(head, feet, use, logh, th, hh, tau, K, iters: int):
         logh = torch.where(better, nl, logh)
         th = torch.where(better, nt, th)
         lam = torch.where(better, (lam / 3.0).clamp_min(1e-9), (lam * 4.0).clamp_max(1e9))
+        # Converged everywhere: every proposed step is below 1e-8 (relative height, radians), or the
+        # cost no longer decreases by more than 1e-12 of itself.
+        tiny = step.abs().amax(-1) < 1e-8
+        flat = (cost - cost_n).abs() <= 1e-12 * cost.abs().clamp_min(1e-300)
+        if bool((tiny | flat).all()):
+            break
     return logh, th
 
 

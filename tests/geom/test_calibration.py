@@ -1,0 +1,252 @@
+"""Calibration from head/feet pairs and ground points (``sdca_geom.calibration``).
+
+Synthetic data are projected with an independent numpy transcription of the pinhole model of
+``docs/geometry.md`` (``X = -y``, ``Y = -x sin θ + (h - z) cos θ``, ``Z = x cos θ + (h - z) sin θ``), not
+with the code under test.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import sdca_geom as g
+from sdca_geom.calibration import Calibration
+
+H, W = 384, 512
+FU, FV = g.focal_from_fov(W, 57.7), g.focal_from_fov(H, 44.6)
+UC, VC = W / 2, H / 2
+
+
+def project(x, y, z, h, th, fu=FU, fv=FV, uc=UC, vc=VC):
+    """World points ``(x, y, z)`` → pixels ``(u, v)`` (numpy reference)."""
+    X = -y
+    Y = -x * np.sin(th) + (h - z) * np.cos(th)
+    Z = x * np.cos(th) + (h - z) * np.sin(th)
+    return np.stack([fu * X / Z + uc, fv * Y / Z + vc], -1)
+
+
+def ground_of(u, v, h, th, fu=FU, fv=FV, uc=UC, vc=VC):
+    """Pixels → ground points (numpy reference: intersect the ray with z = 0)."""
+    a, b = (v - vc) / fv, (u - uc) / fu
+    # ray direction in world: x = cos θ - a sin θ, y = -b, z = -(sin θ + a cos θ) per unit depth
+    dz = -(np.sin(th) + a * np.cos(th))
+    t = -h / dz
+    return np.stack([t * (np.cos(th) - a * np.sin(th)), -t * b], -1)
+
+
+def people(rng, h, th, n, head_sd=0.07, px=1.0, head_mean=1.75):
+    """``n`` people standing in view: image feet uniform below the horizon, heads ``1.75 ± head_sd``."""
+    v_hor = VC - FV * math.tan(th)
+    v0 = max(v_hor + 0.1 * H, 0.0)
+    u = rng.uniform(0, W - 1, n)
+    v = rng.uniform(v0, H - 1, n)
+    gx = ground_of(u, v, h, th)
+    hh = head_mean + head_sd * rng.standard_normal(n)
+    feet = project(gx[:, 0], gx[:, 1], 0.0, h, th)
+    head = project(gx[:, 0], gx[:, 1], hh, h, th)
+    return head + px * rng.standard_normal((n, 2)), feet + px * rng.standard_normal((n, 2))
+
+
+def robust_sd(x):
+    x = np.asarray(x)
+    return 1.4826 * np.median(np.abs(x - np.median(x)))
+
+
+@pytest.fixture(scope="module")
+def forty_cameras():
+    rng = np.random.default_rng(18)
+    B, N = 40, 25
+    hs = rng.uniform(2.2, 16.0, B)
+    ths = np.radians(rng.uniform(10.0, 65.0, B))
+    pairs = [people(rng, hs[b], ths[b], N) for b in range(B)]
+    head = torch.tensor(np.stack([p[0] for p in pairs]))
+    feet = torch.tensor(np.stack([p[1] for p in pairs]))
+    fits = g.calibrate_head_feet_batch(head, feet, FU, FV, UC, VC)
+    return hs, ths, fits
+
+
+@pytest.mark.slow
+def test_recovers_pitch_and_height_of_random_cameras(forty_cameras):
+    hs, ths, fits = forty_cameras
+    good = [
+        abs(math.degrees(c.pitch - t)) < 1.0 and abs(c.height - h) / h < 0.05
+        for h, t, c in zip(hs, ths, fits, strict=True)
+    ]
+    assert sum(good) >= 36, f"{sum(good)} of 40 within 1° and 5 %"
+
+
+@pytest.mark.slow
+def test_reported_sd_is_honest(forty_cameras):
+    hs, ths, fits = forty_cameras
+    zh = [(c.height - h) / c.height_sd for h, c in zip(hs, fits, strict=True)]
+    zt = [(c.pitch - t) / c.pitch_sd for t, c in zip(ths, fits, strict=True)]
+    for z in (zh, zt):
+        assert 0.5 <= robust_sd(z) <= 2.0, robust_sd(z)
+        assert abs(np.median(z)) < 0.6
+
+
+def test_batch_agrees_with_single_fits(forty_cameras):
+    rng = np.random.default_rng(3)
+    head, feet = people(rng, 6.0, math.radians(30), 25)
+    one = g.calibrate_head_feet(torch.tensor(head), torch.tensor(feet), FU, FV, UC, VC)
+    two = g.calibrate_head_feet_batch(torch.tensor(head)[None], torch.tensor(feet)[None], FU, FV, UC, VC)[0]
+    assert one.height == pytest.approx(two.height, rel=1e-9)
+    assert one.pitch == pytest.approx(two.pitch, rel=1e-9)
+
+
+@pytest.mark.parametrize("h, pitch_deg", [(3.8, 4.0), (6.0, 30.0), (40.0, 80.0)])
+def test_exact_pairs_give_the_exact_pose(h, pitch_deg):
+    th = math.radians(pitch_deg)
+    head, feet = people(np.random.default_rng(1), h, th, 30, head_sd=0.0, px=0.0)
+    c = g.calibrate_head_feet(torch.tensor(head), torch.tensor(feet), FU, FV, UC, VC)
+    assert c.height == pytest.approx(h, rel=1e-6)
+    assert c.pitch == pytest.approx(th, abs=1e-7)
+    assert c.rms_px < 1e-4
+    if pitch_deg < 10:  # a real low camera is fitted, not clamped, and flagged
+        assert any("outside the CityUHK-X stated range" in w for w in c.warnings)
+
+
+def test_only_height_over_head_height_is_determined():
+    # Scaling the head height (and its spread) scales the fitted height and leaves the pitch.
+    head, feet = people(np.random.default_rng(2), 7.0, math.radians(25), 30)
+    a = g.calibrate_head_feet(torch.tensor(head), torch.tensor(feet), FU, FV, UC, VC, head_height=1.75)
+    b = g.calibrate_head_feet(
+        torch.tensor(head), torch.tensor(feet), FU, FV, UC, VC, head_height=3.5, head_height_sd=0.14
+    )
+    assert b.height / a.height == pytest.approx(2.0, rel=1e-4)
+    assert b.pitch == pytest.approx(a.pitch, abs=1e-6)
+
+
+def test_outliers_are_flagged_and_do_not_move_the_fit():
+    rng = np.random.default_rng(4)
+    h, th = 8.0, math.radians(35)
+    head, feet = people(rng, h, th, 40)
+    head[:4, 1] -= 60.0  # four badly annotated heads
+    c = g.calibrate_head_feet(torch.tensor(head), torch.tensor(feet), FU, FV, UC, VC)
+    assert not c.inliers[:4].any()
+    assert c.n_inliers >= 33
+    assert abs(math.degrees(c.pitch - th)) < 1.0 and abs(c.height - h) / h < 0.05
+
+
+def test_warnings_and_bad_input():
+    head, feet = people(np.random.default_rng(5), 5.0, math.radians(30), 6)
+    c = g.calibrate_head_feet(torch.tensor(head), torch.tensor(feet), FU, FV, UC, VC)
+    assert any("only 6 pairs" in w for w in c.warnings)
+    swapped = g.calibrate_head_feet(
+        torch.tensor(np.concatenate([head, feet[:1]])),
+        torch.tensor(np.concatenate([feet, head[:1]])),
+        FU,
+        FV,
+        UC,
+        VC,
+    )
+    assert any("head not above the feet" in w for w in swapped.warnings)
+    with pytest.raises(ValueError, match="head"):
+        g.calibrate_head_feet(torch.zeros(5, 3), torch.zeros(5, 3), FU, FV, UC, VC)
+    with pytest.raises(ValueError, match="usable pairs"):
+        g.calibrate_head_feet(torch.tensor(head[:1]), torch.tensor(feet[:1]), FU, FV, UC, VC)
+    with pytest.raises(ValueError, match="head_height"):
+        g.calibrate_head_feet(torch.tensor(head), torch.tensor(feet), FU, FV, UC, VC, head_height=-1.0)
+
+
+def test_predict_heads_matches_the_reference():
+    h, th = 9.0, math.radians(40)
+    c = Calibration(
+        height=h, pitch=th, covariance=torch.zeros(2, 2, dtype=torch.float64), fu=FU, fv=FV, uc=UC, vc=VC
+    )
+    feet = project(np.array([10.0, 20.0]), np.array([1.0, -3.0]), 0.0, h, th)
+    want = project(np.array([10.0, 20.0]), np.array([1.0, -3.0]), 1.75, h, th)
+    got = g.predict_heads(c, torch.tensor(feet), head_height=1.75).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+# -- ground points ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+@pytest.mark.parametrize("n", [4, 7])
+def test_ground_points_exact_in_a_rotated_shifted_frame(n, mirrored):
+    rng = np.random.default_rng(n)
+    h, th = 7.3, math.radians(33.0)
+    world = np.stack([rng.uniform(8, 25, n), rng.uniform(-5, 5, n)], -1)
+    uv = project(world[:, 0], world[:, 1], 0.0, h, th)
+    phi = 2.1
+    R = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
+    plan = world @ R.T + np.array([120.0, -45.0])
+    if mirrored:
+        plan[:, 1] = -plan[:, 1]
+    c = g.calibrate_ground_points(torch.tensor(uv), torch.tensor(plan), FU, FV, UC, VC)
+    assert c.height == pytest.approx(h, rel=1e-9)
+    assert c.pitch == pytest.approx(th, abs=1e-9)
+    assert c.rms_px < 1e-6
+    assert c.extra["mirrored"] is mirrored
+    assert c.method == "ground-points" and c.n_pairs == n
+
+
+def test_ground_points_bad_input():
+    uv = torch.tensor([[10.0, 300.0], [200.0, 300.0], [400.0, 300.0], [100.0, 350.0]], dtype=torch.float64)
+    with pytest.raises(ValueError, match="at least 4"):
+        g.calibrate_ground_points(uv[:3], uv[:3], FU, FV, UC, VC)
+    line = torch.tensor([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [3.0, 3.0]], dtype=torch.float64)
+    with pytest.raises(ValueError, match="collinear"):
+        g.calibrate_ground_points(uv, line, FU, FV, UC, VC)
+
+
+# -- the Calibration record ---------------------------------------------------------------------
+
+
+def _calibration():
+    cov = torch.tensor([[0.04, 0.003], [0.003, 0.0004]], dtype=torch.float64)
+    return Calibration(
+        height=6.0, pitch=0.5, covariance=cov, fu=FU, fv=FV, uc=UC, vc=VC, image_size=(H, W),
+        head_height=1.75, head_height_sd=0.07, n_pairs=3, inliers=torch.tensor([True, False, True]),
+        rms_px=1.5, warnings=("w",),
+    )  # fmt: skip
+
+
+def test_dict_round_trip_and_derived_values():
+    c = _calibration()
+    d = c.to_dict()
+    assert d["format"] == "sdca-calibration/1"
+    assert d["height_sd_m"] == pytest.approx(0.2)
+    assert d["pitch_sd_deg"] == pytest.approx(math.degrees(0.02))
+    assert d["correlation"] == pytest.approx(0.003 / (0.2 * 0.02))
+    assert d["n_inliers"] == 2 and d["image_size"] == [H, W]
+    back = Calibration.from_dict(d)
+    assert back.height == c.height and back.pitch == pytest.approx(c.pitch)
+    torch.testing.assert_close(back.covariance, c.covariance)
+    again = back.to_dict()
+    assert again.keys() == d.keys()
+    for k, v in d.items():
+        assert again[k] == (pytest.approx(v, rel=1e-12) if isinstance(v, float) else v), k
+
+
+def test_camera_rescales_the_intrinsics():
+    c = _calibration()
+    cam = c.camera((H // 4, W // 2))
+    assert float(cam.fu[0]) == pytest.approx(FU / 2) and float(cam.fv[0]) == pytest.approx(FV / 4)
+    assert float(cam.uc[0]) == pytest.approx(UC / 2) and float(cam.vc[0]) == pytest.approx(VC / 4)
+    assert float(cam.height[0]) == 6.0 and float(cam.pitch[0]) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        ("format", "sdca-calibration/0", "format"),
+        ("pitch_deg", 95.0, "pitch_deg"),
+        ("height_m", "six", "height_m"),
+        ("image_size", [384], "image_size"),
+        ("correlation", 1.5, "correlation"),
+    ],
+)
+def test_from_dict_names_the_bad_key(key, value, match):
+    d = _calibration().to_dict()
+    d[key] = value
+    with pytest.raises(ValueError, match=match):
+        Calibration.from_dict(d)
+    if key != "image_size":  # optional: None when not known
+        d.pop(key)
+        with pytest.raises(ValueError, match=key):
+            Calibration.from_dict(d)
