@@ -191,6 +191,126 @@ class TestDataset:
 
 
 # ------------------------------------------------------------------------------------------------
+# Untrusted files: values, damaged objects, split files.
+# ------------------------------------------------------------------------------------------------
+
+
+def _copy(root, dst):
+    import shutil
+
+    for p in root.iterdir():
+        shutil.copy(p, dst / p.name)
+    return dst
+
+
+def _one_line(exc_info) -> str:
+    msg = str(exc_info.value)
+    assert "\n" not in msg
+    return msg
+
+
+class TestUntrustedFiles:
+    @pytest.mark.parametrize("key", ["head_map", "feet_map", "bev_map"])
+    @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -0.5])
+    def test_bad_map_values_name_file_key_and_image(self, root, tmp_path, key, bad):
+        """A NaN/inf/negative map used to load and fail later (as a loss, blamed on "pred")."""
+        d = _copy(root, tmp_path)
+        with h5py.File(d / "scene_001.h5", "r+") as f:
+            f[key][1, 0, 10, 20] = bad
+        ds = CityUHKBEV(d, normalize=False)  # opening stays cheap: maps are checked per item
+        ds[0]  # scene_000 is fine
+        n0 = ds.info["scene_000"].n_images
+        ds[n0]  # scene_001 image 0 is fine
+        with pytest.raises(SceneFormatError) as e:
+            ds[n0 + 1]
+        msg = _one_line(e)
+        assert msg.startswith(str(d / "scene_001.h5")) and f"key '{key}', image 1" in msg
+
+    @pytest.mark.parametrize(
+        "key, index", [("world_coord", (0, 0, 0)), ("head_annotation", (1, 1, 0)), ("bev_center", (0, 1))]
+    )
+    def test_non_finite_coordinates_are_refused_on_open(self, root, tmp_path, key, index):
+        d = _copy(root, tmp_path)
+        with h5py.File(d / "scene_002.h5", "r+") as f:
+            f[key][index] = np.nan
+        with pytest.raises(SceneFormatError, match=rf"scene_002\.h5: key '{key}' must be finite") as e:
+            CityUHKBEV(d)
+        _one_line(e)
+
+    @pytest.mark.parametrize("key", ["camera_fu", "image", "world_coord"])
+    def test_damaged_object_header_names_file_and_key(self, root, tmp_path, key):
+        """Bytes over a dataset's object header used to raise h5py's raw KeyError."""
+        d = _copy(root, tmp_path)
+        path = d / "scene_000.h5"
+        with h5py.File(path, "r") as f:
+            addr = h5py.h5o.get_info(f[key].id).addr
+        data = bytearray(path.read_bytes())
+        data[addr : addr + 4] = b"\xff\xff\xff\xff"
+        path.write_bytes(bytes(data))
+        with pytest.raises(SceneFormatError) as e:
+            CityUHKBEV(d)
+        msg = _one_line(e)
+        assert msg.startswith(f"{path}: key '{key}' cannot be opened")
+
+    def _splits_with(self, root, tmp_path, entry, part="val", protocol="mixed"):
+        import json
+
+        d = _copy(root, tmp_path)
+        data = json.loads((d / "splits.json").read_text())
+        data["protocols"][protocol][part].append(entry)
+        (d / "splits.json").write_text(json.dumps(data))
+        return d
+
+    @pytest.mark.parametrize(
+        "entry, what",
+        [
+            (["scene_000", 1.5], "index must be an integer"),
+            (["scene_000", True], "index must be an integer"),
+            (["scene_000", -1], "index must be an integer"),
+            (["../outside/scene_000", 0], "file name in the data folder"),
+            (["/tmp/scene_000", 0], "file name in the data folder"),
+            ([".scene_000", 0], "file name in the data folder"),
+            ([7, 0], "file name in the data folder"),
+            (["scene_000"], "pairs"),
+        ],
+    )
+    def test_bad_split_entries(self, root, tmp_path, entry, what):
+        (tmp_path / "d").mkdir()
+        d = self._splits_with(root, tmp_path / "d", entry)
+        with pytest.raises(SceneFormatError, match=what) as e:
+            CityUHKBEV(d, split="train")
+        msg = _one_line(e)
+        assert msg.startswith(f"{d / 'splits.json'}: protocol 'mixed', part 'val'")
+
+    def test_a_split_cannot_reach_outside_the_data_folder(self, root, tmp_path):
+        """``../outside/scene_000`` used to open a scene file of another folder."""
+        (tmp_path / "d").mkdir()
+        (tmp_path / "outside").mkdir()
+        _copy(root, tmp_path / "outside")
+        d = self._splits_with(root, tmp_path / "d", ["../outside/scene_000", 0], part="train")
+        with pytest.raises(SceneFormatError, match="file name in the data folder"):
+            CityUHKBEV(d, split="train")
+
+    def test_duplicates_in_a_part_and_across_parts(self, root, tmp_path):
+        import json
+
+        (tmp_path / "a").mkdir()
+        train = json.loads((root / "splits.json").read_text())["protocols"]["mixed"]["train"]
+        d = self._splits_with(root, tmp_path / "a", train[0], part="train")
+        with pytest.raises(SceneFormatError, match="twice in this part"):
+            CityUHKBEV(d, split="train")
+        (tmp_path / "b").mkdir()
+        d = self._splits_with(root, tmp_path / "b", train[0], part="test")
+        with pytest.raises(SceneFormatError, match="also in part 'train'"):
+            CityUHKBEV(d, split="val")
+
+    def test_other_format_is_refused(self, tmp_path):
+        (tmp_path / "splits.json").write_text('{"format": "other-2", "protocols": {}}')
+        with pytest.raises(SceneFormatError, match="format"):
+            read_splits(tmp_path / "splits.json")
+
+
+# ------------------------------------------------------------------------------------------------
 # Horizontal flip.
 # ------------------------------------------------------------------------------------------------
 

@@ -22,9 +22,12 @@ import numpy as np
 
 __all__ = [
     "EXTRA_KEYS",
+    "MAP_KEYS",
     "REQUIRED_KEYS",
     "SceneFormatError",
     "SceneInfo",
+    "atomic_write_text",
+    "check_map",
     "open_scene",
     "validate_scene",
     "write_scene",
@@ -99,7 +102,7 @@ def open_scene(path: str | os.PathLike):
     try:
         return h5py.File(p, "r")
     except OSError as exc:  # h5py reports truncated / foreign files as OSError
-        raise _err(p, f"not a readable HDF5 file (truncated or another format?): {exc}") from None
+        raise _err(p, f"not a readable HDF5 file (truncated or another format?): {_one_line(exc)}") from None
 
 
 def _bind(path, key, shape, symbols, env) -> None:
@@ -119,26 +122,79 @@ def _bind(path, key, shape, symbols, env) -> None:
             env.setdefault(sym, dim)
 
 
-def validate_scene(f, path: object = None) -> SceneInfo:
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _dataset(f, key: str, path: object):
+    """``f[key]``; a damaged object header (h5py raises ``KeyError``/``OSError``) names file and key."""
+    try:
+        return f[key]
+    except (KeyError, OSError, RuntimeError, ValueError) as exc:
+        raise _err(path, f"key {key!r} cannot be opened (a damaged file?): {_one_line(exc)}") from None
+
+
+def _values(f, key: str, path: object) -> np.ndarray:
+    """All of ``f[key]`` as an array; a damaged chunk names file and key."""
+    ds = _dataset(f, key, path)
+    try:
+        return np.asarray(ds[()])
+    except (OSError, RuntimeError, ValueError) as exc:
+        raise _err(path, f"key {key!r} cannot be read (a damaged file?): {_one_line(exc)}") from None
+
+
+def _first_bad(v: np.ndarray, bad: np.ndarray) -> str:
+    where = tuple(int(i) for i in np.argwhere(bad)[0])
+    return f"{v[where]} at index {list(where)} (image {where[0]})"
+
+
+#: Maps read per item (too large to check on open): finite and >= 0, checked by :func:`check_map`.
+MAP_KEYS = ("head_map", "feet_map", "bev_map")
+#: Per-person and per-image float keys checked for finite values on open.
+_FINITE_KEYS = ("head_annotation", "feet_annotation", "world_coord", "bev_coord", "bev_center")
+
+
+def check_map(path: object, key: str, index: int, values: np.ndarray) -> np.ndarray:
+    """``values`` (the map ``key`` of image ``index``) if finite and >= 0, else :class:`SceneFormatError`.
+
+    The density maps are sums of Gaussians: a NaN, an infinity or a negative value is a damaged or a
+    foreign file, reported here with the file, the key and the image instead of later as a bad loss.
+    """
+    ok = np.isfinite(values)
+    if not ok.all():
+        raise _err(path, f"key {key!r}, image {index}: values must be finite, got {values[~ok].flat[0]}")
+    if values.size and values.min() < 0:
+        raise _err(path, f"key {key!r}, image {index}: values must be >= 0, got min {values.min():.4g}")
+    return values
+
+
+def validate_scene(f, path: object = None, check_maps: bool = False) -> SceneInfo:
     """Check an open scene file (``h5py.File`` or a mapping of arrays) against the schema.
 
     Checks the presence of every required key, the shapes (consistent ``N``, ``H``, ``W``, ``H_B``,
-    ``W_B``, ``K``), the dtype kinds, ``num_annotations <= K`` and the pitch range (radians). ``roi_mask``
-    may also be ``(N, H_B, W_B)`` and bool or float.
+    ``W_B``, ``K``), the dtype kinds, ``num_annotations <= K``, the pitch range (radians), positive heights,
+    focal lengths and scales, and finite annotations, world and BEV coordinates, BEV centres and head
+    heights (all small). ``roi_mask`` may also be ``(N, H_B, W_B)`` and bool or float. The maps are large:
+    :class:`~sdca_models.data.CityUHKBEV` checks each image's maps as it reads them (:func:`check_map`);
+    ``check_maps=True`` checks all of them here (:func:`write_scene` does).
 
     Returns:
         the scene's :class:`SceneInfo`.
 
     Raises:
-        SceneFormatError: naming ``path`` and the offending key.
+        SceneFormatError: naming ``path`` and the offending key (also for a damaged object or chunk).
     """
     path = path if path is not None else getattr(f, "filename", "<scene>")
-    missing = [k for k in REQUIRED_KEYS if k not in f]
+    try:
+        present = set(f.keys())
+    except (KeyError, OSError, RuntimeError) as exc:
+        raise _err(path, f"the file's key list cannot be read (a damaged file?): {_one_line(exc)}") from None
+    missing = [k for k in REQUIRED_KEYS if k not in present]
     if missing:
-        raise _err(path, f"missing required key(s) {missing}; present: {sorted(f.keys())}")
+        raise _err(path, f"missing required key(s) {missing}; present: {sorted(present)}")
     env: dict[str, int] = {}
     for key, (symbols, dtype) in REQUIRED_KEYS.items():
-        ds = f[key]
+        ds = _dataset(f, key, path)
         shape = tuple(ds.shape)
         if key == "roi_mask" and len(shape) == 3:
             symbols = ("N", "HB", "WB")
@@ -147,16 +203,19 @@ def validate_scene(f, path: object = None) -> SceneInfo:
         allowed = _KINDS[dtype] + ("bf" if key == "roi_mask" else "")
         if kind not in allowed:
             raise _err(path, f"key {key!r} must have dtype {dtype}, got {ds.dtype}")
-    for key, (symbols, _) in EXTRA_KEYS.items():
-        if key in f:
-            _bind(path, key, tuple(f[key].shape), symbols, env)
-    counts = np.asarray(f["num_annotations"][()])
+    for key, (symbols, dtype) in EXTRA_KEYS.items():
+        if key in present:
+            ds = _dataset(f, key, path)
+            _bind(path, key, tuple(ds.shape), symbols, env)
+            if np.dtype(ds.dtype).kind not in ("iub" if key == "feet_visible" else _KINDS[dtype]):
+                raise _err(path, f"key {key!r} must have dtype {dtype}, got {ds.dtype}")
+    counts = _values(f, "num_annotations", path)
     if counts.size and (counts.min() < 0 or counts.max() > env["K"]):
         raise _err(
             path,
             f"key 'num_annotations' must lie in [0, K = {env['K']}], got [{counts.min()}, {counts.max()}]",
         )
-    angle = np.asarray(f["camera_angle"][()], dtype=np.float64)
+    angle = _values(f, "camera_angle", path).astype(np.float64)
     if angle.size and not (np.isfinite(angle).all() and angle.min() > 0 and angle.max() <= np.pi / 2 + 1e-6):
         raise _err(
             path,
@@ -164,9 +223,19 @@ def validate_scene(f, path: object = None) -> SceneInfo:
             f"[{angle.min():.4g}, {angle.max():.4g}] (degrees, or the original negative tilt?)",
         )
     for key in ("camera_height", "camera_fu", "camera_fv", "bev_scale"):
-        v = np.asarray(f[key][()], dtype=np.float64)
+        v = _values(f, key, path).astype(np.float64)
         if v.size and not (np.isfinite(v).all() and v.min() > 0):
             raise _err(path, f"key {key!r} must be finite and > 0, got min {v.min():.4g}")
+    for key in _FINITE_KEYS + tuple(k for k in ("head_height",) if k in present):
+        v = _values(f, key, path)
+        bad = ~np.isfinite(v)
+        if bad.any():
+            raise _err(path, f"key {key!r} must be finite, got {_first_bad(v, bad)}")
+    if check_maps:
+        for key in MAP_KEYS:
+            v = _values(f, key, path)
+            for i in range(v.shape[0]):
+                check_map(path, key, i, v[i])
     return SceneInfo(env["N"], (env["H"], env["W"]), (env["HB"], env["WB"]), env["K"])
 
 
@@ -213,7 +282,8 @@ def write_scene(
             with gzip at ~15x the write time of the raw bytes.
 
     Raises:
-        SceneFormatError: on a missing key or a shape mismatch (nothing is written).
+        SceneFormatError: on a missing key, a shape mismatch or a non-finite or negative value (nothing is
+            written).
     """
     import h5py
 
@@ -221,7 +291,7 @@ def write_scene(
     unknown = [k for k in arrays if k not in REQUIRED_KEYS and k not in EXTRA_KEYS]
     if unknown:
         raise _err(path, f"unknown key(s) {unknown}")
-    validate_scene(arrays, path)
+    validate_scene(arrays, path, check_maps=True)
     schema = {**REQUIRED_KEYS, **EXTRA_KEYS}
     path.parent.mkdir(parents=True, exist_ok=True)
     # A unique hidden name in the destination folder (same file system, so the rename is atomic); h5py

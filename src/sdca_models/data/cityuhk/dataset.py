@@ -12,7 +12,7 @@ from torch.utils.data import Dataset
 
 from sdca_models.data.cityuhk.items import hflip_item
 from sdca_models.data.cityuhk.splits import PROTOCOLS, read_splits
-from sdca_models.data.h5io import SceneFormatError, open_scene, validate_scene
+from sdca_models.data.h5io import SceneFormatError, check_map, open_scene, validate_scene
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "CityUHKBEV"]
 
@@ -41,6 +41,11 @@ class CityUHKBEV(Dataset):
     ``feet_points``, ``world_points``, ``bev_points (K, 2)`` float32 with ``K = num_people``,
     ``feet_visible (K,)`` bool (all True when the file has no ``feet_visible`` key), ``num_people`` and
     ``index`` 0-d int64.
+
+    Raises:
+        SceneFormatError: on opening, a scene or split file that breaks the schema (``validate_scene``,
+            ``read_splits``); on reading an item, a map with a NaN, infinite or negative value or a damaged
+            chunk, naming the file, the key and the image.
     """
 
     def __init__(
@@ -119,9 +124,12 @@ class CityUHKBEV(Dataset):
         f = self._file(stem)
         path = self.root / f"{stem}.h5"
         try:
-            item = self._read(f, i)
-        except (OSError, KeyError, ValueError) as exc:
-            raise SceneFormatError(f"{path}: cannot read image {i}: {exc}") from exc
+            item = self._read(f, i, path)
+        except SceneFormatError:
+            raise
+        except (OSError, KeyError, ValueError, RuntimeError) as exc:  # a damaged chunk or object header
+            msg = " ".join(str(exc).split())
+            raise SceneFormatError(f"{path}: cannot read image {i} (a damaged file?): {msg}") from exc
         item["index"] = torch.tensor(index, dtype=torch.int64)
         if self.hflip > 0 and float(torch.rand(())) < self.hflip:
             item = hflip_item(item)
@@ -132,7 +140,7 @@ class CityUHKBEV(Dataset):
         return item
 
     @staticmethod
-    def _read(f, i: int) -> dict[str, Tensor]:
+    def _read(f, i: int, path: Path) -> dict[str, Tensor]:
         n = int(f["num_annotations"][i])
 
         def pts(key: str, count: int) -> Tensor:
@@ -142,8 +150,8 @@ class CityUHKBEV(Dataset):
         def scalar(key: str) -> Tensor:
             return torch.tensor(float(f[key][i]), dtype=torch.float32)
 
-        def fmap(key: str) -> Tensor:
-            return torch.from_numpy(np.asarray(f[key][i], dtype=np.float32))
+        def fmap(key: str) -> Tensor:  # finite and >= 0, or an error naming file, key and image
+            return torch.from_numpy(check_map(path, key, i, np.asarray(f[key][i], dtype=np.float32)))
 
         roi = np.asarray(f["roi_mask"][i])
         roi = roi.reshape(1, *roi.shape[-2:]).astype(np.float32) if roi.ndim <= 3 else roi

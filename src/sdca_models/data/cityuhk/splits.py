@@ -72,26 +72,68 @@ def write_splits(path: str | os.PathLike, splits: Mapping) -> Path:
     return atomic_write_text(path, json.dumps({"format": "sdca-splits-1", "protocols": splits}, indent=1))
 
 
+def _stem_ok(stem: object) -> bool:
+    """A scene file's stem names a file in the data folder: no folder part, not hidden, no ``..``."""
+    return (
+        isinstance(stem, str)
+        and stem not in ("", ".", "..")
+        and not stem.startswith(".")
+        and "/" not in stem
+        and "\\" not in stem
+        and "\0" not in stem
+    )
+
+
 def read_splits(path: str | os.PathLike) -> dict[str, dict[str, list[tuple[str, int]]]]:
-    """Read and check a split file; errors name the file and the protocol/part at fault."""
+    """Read and check a split file; errors name the file and the protocol/part/entry at fault.
+
+    Every entry is a ``[stem, index]`` pair: ``stem`` a scene file's name without ``.h5`` in the data
+    folder (no folder part, not hidden: a split file cannot point outside the data folder), ``index`` an
+    integer >= 0 (not ``1.5``, not ``true``). An image appears at most once in a protocol: a duplicate in
+    a part, or an image in two parts (train and test), is an error.
+
+    Raises:
+        SceneFormatError: an unreadable file, another format, or a bad entry, in one line.
+    """
     path = Path(path)
     try:
         data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise SceneFormatError(f"{path}: not a readable split file: {exc}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        msg = " ".join(str(exc).split())
+        raise SceneFormatError(f"{path}: not a readable split file: {msg}") from None
     prot = data.get("protocols") if isinstance(data, dict) else None
     if not isinstance(prot, dict):
         raise SceneFormatError(f"{path}: expected an object with key 'protocols'")
+    fmt = data.get("format", "sdca-splits-1")
+    if fmt != "sdca-splits-1":
+        raise SceneFormatError(f"{path}: key 'format' must be 'sdca-splits-1', got {fmt!r}")
     out: dict[str, dict[str, list[tuple[str, int]]]] = {}
     for name, parts in prot.items():
         if not isinstance(parts, dict):
             raise SceneFormatError(f"{path}: protocol {name!r} must map parts to lists")
         out[name] = {}
+        seen: dict[tuple[str, int], str] = {}
         for part, entries in parts.items():
-            try:
-                out[name][part] = [(str(s), int(i)) for s, i in entries]
-            except (TypeError, ValueError):
-                raise SceneFormatError(
-                    f"{path}: protocol {name!r}, part {part!r}: entries must be [scene, index] pairs"
-                ) from None
+            where = f"{path}: protocol {name!r}, part {part!r}"
+            if not isinstance(entries, list):
+                raise SceneFormatError(f"{where}: expected a list of [scene, index] pairs")
+            rows = []
+            for e in entries:
+                if not (isinstance(e, list | tuple) and len(e) == 2):
+                    raise SceneFormatError(f"{where}: entries must be [scene, index] pairs, got {e!r}")
+                stem, i = e
+                if not _stem_ok(stem):
+                    raise SceneFormatError(
+                        f"{where}: entry {e!r}: the scene must be a file name in the data folder "
+                        "(no folder, not hidden)"
+                    )
+                if isinstance(i, bool) or not isinstance(i, int) or i < 0:
+                    raise SceneFormatError(f"{where}: entry {e!r}: the index must be an integer >= 0")
+                key = (stem, i)
+                if key in seen:
+                    other = "twice in this part" if seen[key] == part else f"also in part {seen[key]!r}"
+                    raise SceneFormatError(f"{where}: entry {e!r} is {other}")
+                seen[key] = part
+                rows.append(key)
+            out[name][part] = rows
     return out
