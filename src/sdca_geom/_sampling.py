@@ -6,10 +6,14 @@ contiguous values and writes every output value once. NCHW features reach the ta
 transpose (:func:`_transpose_rows`); channels-last features are the table. The gradients are exact:
 for the table a gather over the taps sorted by table row (:class:`_TableGrad`), for the tap weights (and
 through them the coordinates and the pose) ``embedding_bag``'s own. Callers (:mod:`sdca_geom.warp`)
-check their inputs first. Design and measurements: ``docs/warp.md``.
+check their inputs first. :func:`_gather_into` writes the same gather into a caller's tensor (``out=``),
+a few MiB at a time. Design: ``docs/warp.md``; measurements: ``benchmarks/README.md``.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -21,6 +25,39 @@ _REDUCED = (torch.float16, torch.bfloat16)
 #: Tables of at most this many pixel rows are indexed with int32 (half the index memory), larger ones
 #: with int64.
 _INT32_ROWS = 2**31 - 1
+
+
+class Projection(NamedTuple):
+    """A projected destination grid: homogeneous source coordinates and the gradients' dtype.
+
+    ``X``: ``(B, M, H_d, W_d)``; ``Y`` and ``w``: the same, or row-shaped ``(B, M, H_d, 1)`` in the
+    separable case; in the geometry dtype. ``grad_dtype``: the dtype of the camera or homography the
+    gradients come back in (it fixes the depth floor).
+    """
+
+    X: Tensor
+    Y: Tensor
+    w: Tensor
+    grad_dtype: torch.dtype
+
+
+class Taps(NamedTuple):
+    """The 4 bilinear taps of every destination pixel: ``idx (N, 4)`` table rows, ``wts (N, 4)`` weights."""
+
+    idx: Tensor
+    wts: Tensor
+
+
+class Scatter(NamedTuple):
+    """The table gradient's bags (:func:`_scatter_plan`): taps sorted by table row.
+
+    ``order``: tap positions (into the flattened taps) in the sorted order; ``bags``: the output row of
+    each; ``offsets``: where each table row's bag starts.
+    """
+
+    order: Tensor
+    bags: Tensor
+    offsets: Tensor
 
 
 def _depth_floor(dtype: torch.dtype) -> float:
@@ -35,13 +72,17 @@ def _depth_floor(dtype: torch.dtype) -> float:
     return torch.finfo(dtype).tiny ** 0.25
 
 
-def _project(homography: Tensor, dsize: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+def _project(
+    homography: Tensor, dsize: tuple[int, int], separable: bool | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """Apply ``(..., 3, 3)`` destination->source homographies to the pixel grid of ``dsize``.
 
     Returns the homogeneous ``(X, Y, w)``: ``X`` is ``(..., H_d, W_d)``; ``Y`` and ``w`` are
     ``(..., H_d, 1)`` when the first column is ``(·, 0, 0)`` for every matrix (the separable case of
     ``_I H_B`` and ``_B H_I``: the source row and the depth depend on the destination row only), else
     ``(..., H_d, W_d)``. Row-shaped tensors make every row quantity below ``W_d`` times cheaper.
+    ``separable``: whether that holds, if the caller knows it by construction (no host read; what
+    :func:`torch.compile` needs); ``None`` looks at the matrices.
     """
     Hd, Wd = dsize
     ub = torch.arange(Wd, dtype=homography.dtype, device=homography.device)
@@ -50,7 +91,9 @@ def _project(homography: Tensor, dsize: tuple[int, int]) -> tuple[Tensor, Tensor
     X = h[..., 0, 0] * ub + (h[..., 0, 1] * vb + h[..., 0, 2])
     Y = h[..., 1, 1] * vb + h[..., 1, 2]
     w = h[..., 2, 1] * vb + h[..., 2, 2]
-    if not bool((homography[..., 1:, 0] == 0).all()):
+    if separable is None:
+        separable = bool((homography[..., 1:, 0] == 0).all())
+    if not separable:
         Y = Y + h[..., 1, 0] * ub
         w = w + h[..., 2, 0] * ub
     return X, Y, w
@@ -87,10 +130,9 @@ def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
     blocks (``(K/k, R, k) -> (R, K/k, k)``), so each copy reads and writes full cache lines, and ATen
     shares both between torch's threads. The strips go through one reused buffer of a few MiB, a chunk
     of images at a time, which stays in cache and keeps the workspace O(1) (with glibc's default malloc
-    an input-sized temporary would be a fresh mmap, faulted in on every call). At the BEV-Net workload
-    (8 x 512 x 3072 float32, 2 cores) that is 8-9 ms against 13-19 ms for B 2-D transposes
-    (``docs/warp.md``). When ``k`` divides only ``R`` the blocks are taken along ``R`` (the same two
-    copies in the other order); when it divides neither, one permuted copy.
+    an input-sized temporary would be a fresh mmap, faulted in on every call). When ``k`` divides only
+    ``R`` the blocks are taken along ``R`` (the same two copies in the other order); when it divides
+    neither, one permuted copy.
     """
     src = x.detach()  # never recorded by autograd: _PixelRows is the op
     out = torch.empty(B, R, K, dtype=src.dtype, device=src.device)
@@ -146,7 +188,7 @@ def _pixel_rows(features: Tensor) -> Tensor:
     """The ``(B·H·W, C)`` table of pixel rows of C contiguous values that embedding_bag gathers from.
 
     A view for channels-last input. A strided table (B = 1 makes the reshape of NCHW a transposed view)
-    would send embedding_bag down a path over 10x slower, so other layouts are copied.
+    would send embedding_bag down a much slower path, so other layouts are copied.
     """
     B, C, H, W = features.shape
     rows = features.permute(0, 2, 3, 1)
@@ -160,13 +202,13 @@ def _pixel_rows(features: Tensor) -> Tensor:
 def _bag_offsets(rows: Tensor, n: int, counting: bool | None = None) -> Tensor:
     """Start of each of the ``n`` bags in the sorted row indices ``rows`` (empty bags included).
 
-    Counting (``bincount`` + ``cumsum``) is the faster on the CPU (48 vs 52 ms of the BEV-Net
-    workload's table gradient); binary search (``searchsorted``) is deterministic on CUDA, where
-    ``bincount`` raises under ``torch.use_deterministic_algorithms(True)``. ``counting`` picks one
-    (default: by device).
+    Counting (``bincount`` + ``cumsum``) is the faster on the CPU; binary search (``searchsorted``) is
+    deterministic on CUDA, where ``bincount`` raises under ``torch.use_deterministic_algorithms(True)``,
+    and its output size does not depend on the data (what :func:`torch.compile` needs). ``counting``
+    picks one (default: counting on the CPU in eager mode).
     """
     if counting is None:
-        counting = rows.device.type == "cpu"
+        counting = rows.device.type == "cpu" and not torch.compiler.is_compiling()
     if not counting:
         starts = torch.arange(n, dtype=rows.dtype, device=rows.device)
         return torch.searchsorted(rows, starts, out_int32=rows.dtype == torch.int32)
@@ -176,7 +218,7 @@ def _bag_offsets(rows: Tensor, n: int, counting: bool | None = None) -> Tensor:
     return offsets
 
 
-def _scatter_plan(idx: Tensor, rows: int) -> tuple[Tensor, Tensor, Tensor]:
+def _scatter_plan(idx: Tensor, rows: int) -> Scatter:
     """The table gradient's bags for the taps ``idx (N, k)`` into a table of ``rows`` rows.
 
     Returns ``(order, bags, offsets)``: the tap positions sorted (stably) by table row, the output row of
@@ -186,17 +228,17 @@ def _scatter_plan(idx: Tensor, rows: int) -> tuple[Tensor, Tensor, Tensor]:
     flat = idx.reshape(-1)
     keys, order = torch.sort(flat, stable=True)  # stable: a fixed summation order per row
     bags = torch.div(order, idx.shape[1], rounding_mode="floor").to(flat.dtype)
-    return order, bags, _bag_offsets(keys, rows)
+    return Scatter(order, bags, _bag_offsets(keys, rows))
 
 
 class _TableGrad(torch.autograd.Function):
     """Identity on the gathered rows; its backward gives the table's gradient (the gather's scatter).
 
     ``embedding_bag``'s own table gradient sorts the taps and then adds one scaled output-gradient row
-    per tap (an ``axpy`` of ``C`` values each): 105 ms of the BEV-Net workload's backward, 6.5 ms of the
-    small case's. The same sum is a gather too: sorted by table row, the taps of each row form a bag of
-    output-gradient rows with the taps' weights, so the forward kernel computes it (48 and 2.4 ms,
-    identical values; ``docs/warp.md``). The tap weights' gradient stays with ``embedding_bag``.
+    per tap (an ``axpy`` of ``C`` values each). The same sum is a gather too: sorted by table row, the
+    taps of each row form a bag of output-gradient rows with the taps' weights, so the forward kernel
+    computes it, with identical values (``docs/warp.md``). The tap weights' gradient stays with
+    ``embedding_bag``.
     ``scatter``: the taps' :func:`_scatter_plan`, if kept; else made in the backward.
     """
 
@@ -256,7 +298,7 @@ class _SecondOrderError(torch.autograd.Function):
         )
 
 
-def _gather(idx: Tensor, table: Tensor, wts: Tensor, scatter=None) -> Tensor:
+def _gather(idx: Tensor, table: Tensor, wts: Tensor, scatter: Callable[[], Scatter] | None = None) -> Tensor:
     """``embedding_bag(idx, table, per_sample_weights=wts)``; the table gradient by :class:`_TableGrad`.
 
     ``scatter``: ``None`` or a callable returning the taps' :func:`_scatter_plan` (called only when the
@@ -288,9 +330,7 @@ def _coords(
     return u, v
 
 
-def _tap_table(
-    u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype
-) -> tuple[Tensor, Tensor]:
+def _tap_table(u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype) -> Taps:
     """``(N, 4)`` row indices into the ``(B·H·W, C)`` pixel table and bilinear weights in ``dtype``.
 
     ``u``: ``(B, M, H_d, W_d)``; ``v``: the same or row-shaped ``(B, M, H_d, 1)``. ``N = B·M·H_d·W_d``.
@@ -304,25 +344,81 @@ def _tap_table(
     # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
     idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)
     wts = torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
-    return idx, wts
+    return Taps(idx, wts)
 
 
-def _gather_rows(features: Tensor, idx: Tensor, wts: Tensor, dsize: tuple[int, int], scatter=None) -> Tensor:
+def _gather_rows(
+    features: Tensor,
+    idx: Tensor,
+    wts: Tensor,
+    dsize: tuple[int, int],
+    scatter: Callable[[], Scatter] | None = None,
+) -> Tensor:
     """The gather of ``features (B, C, H, W)`` at the taps: ``(B, M, C, H_d, W_d)``, channels-last strides."""
     B, C = features.shape[:2]
     out = _gather(idx, _pixel_rows(features), wts, scatter)
     return out.view(B, -1, *dsize, C).permute(0, 1, 4, 2, 3)
 
 
+#: ``out=`` is filled a piece of about this many bytes at a time: each piece's gather result is small
+#: enough to come from (and go back to) the heap, whatever the C library's allocator policy, so no
+#: output-sized temporary is allocated or faulted in.
+_OUT_PIECE_BYTES = 1 << 23
+
+
+def _gather_into(features: Tensor, taps: Taps, shared: bool, out: Tensor) -> Tensor:
+    """The gather of :func:`_gather_rows` written into ``out (B, M, C, H_d, W_d)``, any strides; no autograd.
+
+    ``taps``: the batch's taps (rows offset into each image's block of pixel rows), or with ``shared``
+    one image's taps (rows of its own block) used for every image. Image by image: the image's pixel
+    rows (a view, or a transposed copy of one image), then pieces of whole planes, or of rows of one
+    plane, of about :data:`_OUT_PIECE_BYTES`, each gathered and copied into its place in ``out``.
+    """
+    B, C, H, W = features.shape
+    M, Hd, Wd = out.shape[1], out.shape[3], out.shape[4]
+    P = M * Hd * Wd  # taps per image
+    dst = out.permute(0, 1, 3, 4, 2)  # (B, M, H_d, W_d, C), a view of out
+    row_bytes = Wd * C * out.element_size()
+    plane_rows = max(1, _OUT_PIECE_BYTES // row_bytes)
+    for b in range(B):
+        table = _pixel_rows(features[b : b + 1])
+        idx, wts = taps if shared else (taps.idx[b * P : (b + 1) * P], taps.wts[b * P : (b + 1) * P])
+        if not shared and b:
+            idx = idx - b * H * W
+        if plane_rows >= Hd:  # whole planes per piece
+            step = max(1, plane_rows // Hd)
+            pieces = [(m, min(m + step, M), 0, Hd) for m in range(0, M, step)]
+        else:  # rows of one plane per piece
+            rows = range(0, Hd, plane_rows)
+            pieces = [(m, m + 1, r, min(r + plane_rows, Hd)) for m in range(M) for r in rows]
+        for m0, m1, r0, r1 in pieces:
+            if r0 == 0 and r1 == Hd:
+                lo, hi, dst_piece = m0 * Hd * Wd, m1 * Hd * Wd, dst[b, m0:m1]
+            else:
+                lo, hi, dst_piece = (m0 * Hd + r0) * Wd, (m0 * Hd + r1) * Wd, dst[b, m0, r0:r1]
+            piece = F.embedding_bag(idx[lo:hi], table, mode="sum", per_sample_weights=wts[lo:hi])
+            dst_piece.copy_(piece.view(dst_piece.shape))
+    return out
+
+
 def _sample(
-    features: Tensor, X: Tensor, Y: Tensor, w: Tensor, grad_dtype: torch.dtype, min_depth: float = 0.0
+    features: Tensor,
+    X: Tensor,
+    Y: Tensor,
+    w: Tensor,
+    grad_dtype: torch.dtype,
+    min_depth: float = 0.0,
+    out: Tensor | None = None,
 ) -> Tensor:
     """Bilinear sampling of ``features (B, C, H, W)`` at ``(X / w, Y / w)``; zero where ``w ≤ min_depth``.
 
     ``X``: ``(B, M, H_d, W_d)``; ``Y, w``: the same or row-shaped ``(B, M, H_d, 1)``; geometry dtype.
-    Returns ``(B, M, C, H_d, W_d)`` in the dtype of ``features``, a view of ``(B, M, H_d, W_d, C)``.
+    Returns ``(B, M, C, H_d, W_d)`` in the dtype of ``features``, a view of ``(B, M, H_d, W_d, C)``;
+    with ``out`` (checked by the caller), ``out`` filled (:func:`_gather_into`).
     """
     B, _, H, W = features.shape
     u, v = _coords(X, Y, w, (H, W), grad_dtype, min_depth)
-    idx, wts = _tap_table(u, v, B, (H, W), features.dtype)
-    return _gather_rows(features, idx, wts, tuple(X.shape[2:]))
+    taps = _tap_table(u, v, B, (H, W), features.dtype)
+    if out is not None:
+        return _gather_into(features, taps, False, out)
+    return _gather_rows(features, taps.idx, taps.wts, tuple(X.shape[2:]))

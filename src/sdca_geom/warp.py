@@ -1,13 +1,16 @@
 r"""The BEV-Transform: differentiable warps of image-view feature maps onto the BEV grid (paper §4.2, 4.3).
 
-Backward sampling (paper eq. grid_transform): every BEV pixel ``(u^B, v^B)`` is mapped by the
+Backward sampling (paper eq. 9): every BEV pixel ``(u^B, v^B)`` is mapped by the
 image-from-BEV homography :math:`{}_I H_B` of a plane at height ``h0`` to an image point ``(u, v)``, and
 the feature map is read there with bilinear interpolation. Conventions (``docs/warp.md``):
 
 * pixel centres are integers (``align_corners=True``), intrinsics are in pixels of the warped map;
 * **zero** outside the image (bilinear taps outside the image read zero, as ``grid_sample`` with
   ``padding_mode="zeros"``) and wherever the plane point is not in front of the camera (depth, the third
-  homogeneous coordinate of :math:`{}_I H_B [u^B, v^B, 1]^\top`, is ``≤ 0``);
+  homogeneous coordinate of :math:`{}_I H_B [u^B, v^B, 1]^\top`, is ``≤ 0``). A plane at the camera's
+  height is in front of it wherever it lies ahead, and every one of its points projects onto the horizon
+  row ``v = vc - fv tan θ``: its BEV map repeats that image row (zero where the horizon is outside the
+  image); a plane above the camera is seen from below, above the horizon;
 * the warp is used with *predicted* poses, so for any finite pose it returns finite values and
   gradients: the pitch is clamped into ``[PITCH_MIN, π/2]`` and the camera height to at least
   :data:`HEIGHT_MIN` (gradients pass where the value was not clamped, as with :func:`torch.clamp`).
@@ -19,14 +22,16 @@ per-tap bilinear weights, which reads each tap's ``C`` contiguous values and wri
 once. Its gradient is exact: for the features a gather over the taps sorted by table row, for the
 sampling coordinates and hence the pose through the tap weights. The separable structure of ``_I H_B``
 (image row and depth depend on the BEV row only) keeps the row quantities ``W_B`` times smaller than
-the pixel grid. Results are views with channels-last strides (physically ``(B, M, H_B, W_B, C)``).
-Design and measurements: ``docs/warp.md``.
+the pixel grid. Results are views with channels-last strides (physically ``(B, M, H_B, W_B, C)``);
+``out=`` fills a caller's tensor instead (no autograd), which spares a fresh output's page faults.
+Design: ``docs/warp.md``; measurements: ``benchmarks/README.md``.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -37,13 +42,28 @@ from ._checks import (
     PITCH_MAX,
     PITCH_MIN,
     ArgLike,
+    PlaneHeightLike,
     bev_size_tuple,
     camera_tensors,
     check_finite,
     check_positive,
+    check_tensor,
+    check_value,
+    checks_mode,
     plane_heights_tensor,
 )
-from ._sampling import _REDUCED, _coords, _gather_rows, _project, _sample, _tap_table
+from ._sampling import (
+    _REDUCED,
+    Projection,
+    Scatter,
+    Taps,
+    _coords,
+    _gather_into,
+    _gather_rows,
+    _project,
+    _sample,
+    _tap_table,
+)
 from .camera import GroundCamera
 
 __all__ = [
@@ -72,16 +92,59 @@ HEIGHT_MIN = 1e-3
 # --------------------------------------------------------------------------------------------------
 
 
+class CameraArgs(NamedTuple):
+    """The camera arguments of :func:`bev_warp` as given (numbers or tensors), before any check."""
+
+    height: ArgLike
+    pitch: ArgLike
+    fu: ArgLike
+    fv: ArgLike
+    uc: ArgLike | None
+    vc: ArgLike | None
+    plane_heights: PlaneHeightLike
+
+
+class _Camera(NamedTuple):
+    """Checked, clamped camera tensors in the geometry dtype: ``(B,)`` each, plane heights ``(B, M)``.
+
+    ``dtype``: the camera's own dtype (the gradients come back in it).
+    """
+
+    dtype: torch.dtype
+    height: Tensor
+    pitch: Tensor
+    fu: Tensor
+    fv: Tensor
+    uc: Tensor
+    vc: Tensor
+    plane_heights: Tensor
+
+
 def _check_features(features: object, name: str = "features") -> Tensor:
-    if not isinstance(features, Tensor):
-        raise TypeError(f"{name} must be a tensor of shape (B, C, H, W), got {type(features).__name__}")
-    if features.dim() != 4:
-        raise ValueError(f"{name} must have shape (B, C, H, W), got shape {tuple(features.shape)}")
-    if not features.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {features.dtype}")
+    check_tensor(features, name, ["B", "C", "H", "W"], dtype="floating")
     if features.numel() == 0:
         raise ValueError(f"{name} must be non-empty, got shape {tuple(features.shape)}")
     return features
+
+
+def _check_camera_values(cam: dict[str, Tensor]) -> None:
+    """All finite, ``fu, fv, vc > 0``: one stacked check; the per-argument checks name the culprit.
+
+    In eager mode on the CPU a failure of the stacked check reruns the per-argument checks, which raise
+    the ``ValueError`` naming the argument; elsewhere (accelerators, :func:`torch.compile`) the stacked
+    check goes to :func:`sdca_geom._checks.check_value`, which does not wait on the device.
+    """
+    vals = torch.stack(list(cam.values()))  # (6, B)
+    ok = torch.isfinite(vals)
+    ok[2:4] &= vals[2:4] > 0  # fu, fv
+    ok[5] &= vals[5] > 0  # vc > 0 keeps the BEV scale s ∝ vc finite and positive
+    if torch.compiler.is_compiling() or vals.device.type != "cpu":
+        check_value(ok, "the camera arguments must be finite, with fu, fv and vc > 0")
+        return
+    if checks_mode() == "off" or bool(ok.all()):
+        return
+    check_finite(**cam)
+    check_positive(fu=cam["fu"], fv=cam["fv"], vc=cam["vc"])
 
 
 def _geometry_dtype(device: torch.device) -> torch.dtype:
@@ -91,26 +154,20 @@ def _geometry_dtype(device: torch.device) -> torch.dtype:
     return torch.float32 if device.type == "mps" else torch.float64
 
 
-def _camera(
-    features: Tensor | None,
-    height: ArgLike,
-    pitch: ArgLike,
-    fu: ArgLike,
-    fv: ArgLike,
-    uc: ArgLike | None,
-    vc: ArgLike | None,
-    plane_heights: object,
-    image_size: tuple[int, int],
-):
-    """Checked, clamped camera tensors, ``(B,)`` each, and ``(B, M)`` plane heights, in float64."""
+def _camera(features: Tensor | None, args: CameraArgs, image_size: tuple[int, int]) -> _Camera:
+    """The checked, clamped camera of ``args`` in the geometry dtype (float64 but on MPS).
+
+    ``features`` (or ``None``) fixes the batch and, for float32/float64, the camera's dtype.
+    """
     H, W = image_size
+    plane_heights = args.plane_heights
     named = {
-        "height": height,
-        "pitch": pitch,
-        "fu": fu,
-        "fv": fv,
-        "uc": W / 2.0 if uc is None else uc,
-        "vc": H / 2.0 if vc is None else vc,
+        "height": args.height,
+        "pitch": args.pitch,
+        "fu": args.fu,
+        "fv": args.fv,
+        "uc": W / 2.0 if args.uc is None else args.uc,
+        "vc": H / 2.0 if args.vc is None else args.vc,
     }
     extra: dict[str, object] = {}
     if features is not None and features.dtype not in _REDUCED:
@@ -126,14 +183,13 @@ def _camera(
     cdt = tensors[0].dtype
     gdt = _geometry_dtype(tensors[0].device if features is None else features.device)
     h, th, fu_, fv_, uc_, vc_ = (t.to(gdt).expand(B) for t in tensors)
-    check_finite(height=h, pitch=th, fu=fu_, fv=fv_, uc=uc_, vc=vc_)
     # vc > 0 keeps the BEV scale s = (2 vc / H_B) h / (sin θ (vc cos θ + fv sin θ)) finite and positive.
-    check_positive(fu=fu_, fv=fv_, vc=vc_)
+    _check_camera_values({"height": h, "pitch": th, "fu": fu_, "fv": fv_, "uc": uc_, "vc": vc_})
     ph, _ = plane_heights_tensor(plane_heights, B, gdt, h.device, name="plane_heights")
     check_finite(plane_heights=ph)
     h = h.clamp(min=HEIGHT_MIN)
     th = th.clamp(PITCH_MIN, PITCH_MAX)
-    return cdt, h, th, fu_, fv_, uc_, vc_, ph
+    return _Camera(cdt, h, th, fu_, fv_, uc_, vc_, ph)
 
 
 #: Homography entries must stay below this magnitude, so that the projected coordinates are finite.
@@ -141,19 +197,20 @@ _MAX_ENTRY = 1e100
 
 
 def _check_matrices(Hm: Tensor, name: str | None = None) -> None:
-    ok = torch.isfinite(Hm).all() & (Hm.abs() < _MAX_ENTRY).all()
-    if not bool(ok):
-        what = name or "the camera arguments give a homography that"
-        raise ValueError(
-            f"{what} must be finite with entries below {_MAX_ENTRY:g} in magnitude"
-            + ("" if name else " (check the intrinsics and plane heights)")
-        )
+    what = name or "the camera arguments give a homography that"
+    check_value(
+        Hm.abs() < _MAX_ENTRY,  # False for NaN too
+        f"{what} must be finite with entries below {_MAX_ENTRY:g} in magnitude"
+        + ("" if name else " (check the intrinsics and plane heights)"),
+    )
 
 
-def _ihb(h, th, fu, fv, uc, vc, ph, bev_size) -> Tensor:
-    """``(B, M, 3, 3)`` image-from-BEV homographies for ``(B,)`` cameras and ``(B, M)`` planes."""
+def _ihb(cam: _Camera, bev_size: tuple[int, int]) -> Tensor:
+    """``(B, M, 3, 3)`` image-from-BEV homographies (paper eq. 5): ``(B,)`` cameras, ``(B, M)`` planes."""
     c = lambda t: t.unsqueeze(-1)
-    return _h._iHB(c(h), c(h) - ph, c(torch.cos(th)), c(torch.sin(th)), c(fu), c(fv), c(uc), c(vc), bev_size)
+    h, th = c(cam.height), c(cam.pitch)
+    hp = h - cam.plane_heights
+    return _h._iHB(h, hp, torch.cos(th), torch.sin(th), c(cam.fu), c(cam.fv), c(cam.uc), c(cam.vc), bev_size)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -230,24 +287,45 @@ def warp_homography(
     return out[:, 0] if single else out
 
 
-def _bev_geometry(features: Tensor | None, image_size: tuple[int, int], size: tuple[int, int], camera):
-    """The checked camera's projected BEV grid ``(X, Y, w)`` and the gradient dtype, for :func:`bev_warp`.
+def _bev_geometry(
+    features: Tensor | None, image_size: tuple[int, int], size: tuple[int, int], args: CameraArgs
+) -> Projection:
+    """The checked camera's projected BEV grid (row-shaped ``Y, w``), for :func:`bev_warp` and the plan.
 
-    ``camera`` is ``(height, pitch, fu, fv, uc, vc, plane_heights)``; ``features`` (or ``None``) fixes the
-    dtype and batch as in :func:`_camera`.
+    ``features`` (or ``None``) fixes the dtype and batch as in :func:`_camera`.
     """
-    height, pitch, fu, fv, uc, vc, plane_heights = camera
-    if isinstance(plane_heights, int | float) and not isinstance(plane_heights, bool):
-        plane_heights = (float(plane_heights),)
-    cdt, h, th, fu_, fv_, uc_, vc_, ph = _camera(
-        features, height, pitch, fu, fv, uc, vc, plane_heights, image_size
-    )
-    if ph.dim() == 2 and ph.shape[1] == 0:
+    ph = args.plane_heights
+    if isinstance(ph, int | float) and not isinstance(ph, bool):
+        args = args._replace(plane_heights=(float(ph),))
+    cam = _camera(features, args, image_size)
+    if cam.plane_heights.dim() == 2 and cam.plane_heights.shape[1] == 0:
         raise ValueError("plane_heights must hold at least one plane height, got an empty group")
-    Hm = _ihb(h, th, fu_, fv_, uc_, vc_, ph, size)
+    Hm = _ihb(cam, size)
     _check_matrices(Hm)
-    X, Y, w = _project(Hm, size)
-    return X, Y, w, cdt
+    X, Y, w = _project(Hm, size, separable=True)  # _I H_B's first column is (·, 0, 0) by construction
+    return Projection(X, Y, w, cam.dtype)
+
+
+def _check_out(out: object, shape: tuple[int, ...], features: Tensor, needs_grad: bool) -> Tensor:
+    """``out=``: a tensor of the result's shape, dtype and device; refused where autograd would record."""
+    check_tensor(out, "out", None)
+    if tuple(out.shape) != shape:
+        raise ValueError(f"out must have shape {shape} (B, M, C, H_B, W_B), got {tuple(out.shape)}")
+    if out.dtype != features.dtype:
+        raise TypeError(f"out must have the features' dtype {features.dtype}, got {out.dtype}")
+    if out.device != features.device:
+        raise ValueError(f"out is on {out.device} but features are on {features.device}")
+    if needs_grad or (torch.is_grad_enabled() and out.requires_grad):
+        raise RuntimeError(
+            "bev_warp: out= does not support automatic differentiation (as PyTorch's out= arguments); "
+            "call it without out=, or under torch.no_grad() / with inputs that do not require grad"
+        )
+    return out
+
+
+def _records_graph(*args: object) -> bool:
+    """Whether autograd would record a call on ``args`` (grad mode on and a tensor requiring grad)."""
+    return torch.is_grad_enabled() and any(isinstance(a, Tensor) and a.requires_grad for a in args)
 
 
 def bev_warp(
@@ -258,17 +336,21 @@ def bev_warp(
     fv: ArgLike,
     uc: ArgLike | None = None,
     vc: ArgLike | None = None,
-    plane_heights: object = (0.0,),
+    plane_heights: PlaneHeightLike = (0.0,),
     bev_size: tuple[int, int] | None = None,
+    *,
+    out: Tensor | None = None,
 ) -> Tensor:
     r"""BEV-Transform of an image-view feature map onto a group of horizontal planes (paper §4.2-4.3).
 
     For each plane ``h0`` and BEV pixel ``(u^B, v^B)``, the image point
-    :math:`[u, v, 1]^\top \sim {}_I H_B(h - h_0, \theta) [u^B, v^B, 1]^\top` (paper eq. grid_transform,
+    :math:`[u, v, 1]^\top \sim {}_I H_B(h - h_0, \theta) [u^B, v^B, 1]^\top` (paper eq. 9,
     :func:`sdca_geom.image_from_bev`) is read from ``features`` by bilinear interpolation
     (``align_corners=True`` pixel centres, zero padding). The output is **zero** outside the image and
-    where the plane point's depth (third homogeneous coordinate) is ``≤ 0``: behind the camera, beyond
-    the horizon, or on a plane at or above the camera.
+    where the plane point's depth (third homogeneous coordinate) is ``≤ 0``: behind the camera or, for a
+    plane below it, beyond the horizon. A plane at the camera's height projects onto the horizon row
+    ``vc - fv tan θ`` (each of its BEV rows repeats that row, zero if it is outside the image); a plane
+    above the camera is seen from below.
 
     Differentiable in ``features``, ``height``, ``pitch``, ``fu``, ``fv``, ``uc``, ``vc`` and tensor
     ``plane_heights`` (exact autograd). Second derivatives (``create_graph=True``) are exact through the
@@ -288,16 +370,22 @@ def bev_warp(
             batch, or ``(B, M)``. Default: the ground only.
         bev_size: ``(H_B, W_B)``; default ``(H, W)``. The BEV scale follows from ``H_B``
             (:func:`sdca_geom.bev_scale`).
+        out: a ``(B, M, C, H_B, W_B)`` tensor of the features' dtype and device (any strides) to write
+            the result into, as PyTorch's ``out=``: a caller that warps repeatedly reuses its pages
+            instead of a fresh output's. Not differentiable: refused where autograd would record.
 
     Returns:
         ``(B, M, C, H_B, W_B)`` in the dtype of ``features``, with channels-last strides (physically
-        ``(B, M, H_B, W_B, C)``; ``reshape(B * M, C, H_B, W_B)`` is a ``torch.channels_last`` view).
+        ``(B, M, H_B, W_B, C)``; ``reshape(B * M, C, H_B, W_B)`` is a ``torch.channels_last`` view);
+        ``out`` itself when given.
 
     Raises:
         TypeError: non-tensor or integer features, integer camera tensors, a camera dtype different
-            from float32/float64 features.
+            from float32/float64 features, ``out`` of another dtype.
         ValueError: features not 4-D, batch mismatch, an empty plane group, ``bev_size`` not two
-            positive integers, non-finite arguments, ``fu`` or ``fv`` not positive.
+            positive integers, non-finite arguments, ``fu`` or ``fv`` not positive, ``out`` of another
+            shape or device.
+        RuntimeError: ``out`` where autograd would record the call.
 
     Example:
         >>> f = torch.randn(2, 16, 48, 64)
@@ -306,9 +394,13 @@ def bev_warp(
     """
     features = _check_features(features)
     size = (features.shape[2], features.shape[3]) if bev_size is None else bev_size_tuple(bev_size)
-    camera = (height, pitch, fu, fv, uc, vc, plane_heights)
-    X, Y, w, cdt = _bev_geometry(features, tuple(features.shape[2:]), size, camera)
-    return _sample(features, X, Y, w, cdt)
+    args = CameraArgs(height, pitch, fu, fv, uc, vc, plane_heights)
+    grid = _bev_geometry(features, tuple(features.shape[2:]), size, args)
+    if out is not None:
+        shape = (features.shape[0], grid.X.shape[1], features.shape[1], *size)
+        needs_grad = _records_graph(features, height, pitch, fu, fv, uc, vc, plane_heights)
+        out = _check_out(out, shape, features, needs_grad)
+    return _sample(features, grid.X, grid.Y, grid.w, grid.grad_dtype, out=out)
 
 
 def _per_frame(t: Tensor, step: int, frames: int) -> Tensor:
@@ -325,7 +417,9 @@ class BEVWarpPlan:
     camera warping many frames pays only the gather. A plan of one camera applies to any batch of
     frames; a plan of ``B`` cameras to batches of ``B``. Differentiable in ``features`` only: the camera
     is fixed (tensors in it are detached). The taps are computed on the first call with features of a
-    dtype, as :func:`bev_warp` computes them for that dtype, and kept.
+    dtype, as :func:`bev_warp` computes them for that dtype, and kept (under :func:`torch.compile`
+    taps not yet kept are computed in the graph). ``plan(features, out=t)`` writes into ``t`` as
+    :func:`bev_warp`'s ``out=``.
 
     Attributes:
         image_size: ``(H, W)`` of the feature maps it takes. bev_size: ``(H_B, W_B)`` of its output.
@@ -336,24 +430,24 @@ class BEVWarpPlan:
         self,
         image_size: tuple[int, int],
         bev_size: tuple[int, int],
-        camera: tuple,
+        camera: CameraArgs,
         device: torch.device | str | None = None,
     ) -> None:
         self.image_size, self.bev_size = image_size, bev_size
         tensors = [c for c in camera if isinstance(c, Tensor)]
         dev = torch.device(device) if device is not None else (tensors[0].device if tensors else None)
-        self._camera = tuple(
-            c.detach().to(dev) if isinstance(c, Tensor) and dev is not None else c for c in camera
+        self._camera = CameraArgs(
+            *(c.detach().to(dev) if isinstance(c, Tensor) and dev is not None else c for c in camera)
         )
         # Checked now; the geometry in the camera's own dtype serves half-precision features.
-        X, Y, w, cdt = _bev_geometry(None, image_size, bev_size, self._camera)
+        own = _bev_geometry(None, image_size, bev_size, self._camera)
         if dev is not None:
-            X, Y, w = X.to(dev), Y.to(dev), w.to(dev)
-        self._device = X.device  # as tensors report it ("cuda" becomes "cuda:0"), for the checks below
-        self.batch, self.num_planes = X.shape[:2]
-        self._own = (X, Y, w, cdt)
-        self._taps: dict[torch.dtype, tuple[Tensor, Tensor]] = {}
-        self._scatters: dict[torch.dtype, tuple[Tensor, Tensor, Tensor]] = {}
+            own = own._replace(X=own.X.to(dev), Y=own.Y.to(dev), w=own.w.to(dev))
+        self._device = own.X.device  # as tensors report it ("cuda" becomes "cuda:0"), for the checks below
+        self.batch, self.num_planes = own.X.shape[:2]
+        self._own = own
+        self._taps: dict[torch.dtype, Taps] = {}
+        self._scatters: dict[torch.dtype, Scatter] = {}
 
     @property
     def device(self) -> torch.device:
@@ -363,47 +457,60 @@ class BEVWarpPlan:
         """The same plan on ``device`` (its taps are computed there on first use)."""
         return BEVWarpPlan(self.image_size, self.bev_size, self._camera, device)
 
-    def _taps_for(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    def _make_taps(self, dtype: torch.dtype) -> Taps:
+        if dtype in _REDUCED:
+            grid = self._own
+        else:  # float32/float64 features fix the camera's dtype in bev_warp: the same here
+            probe = torch.empty(self.batch, 0, *self.image_size, dtype=dtype, device=self.device)
+            grid = _bev_geometry(probe, self.image_size, self.bev_size, self._camera)
+        u, v = _coords(grid.X, grid.Y, grid.w, self.image_size, grid.grad_dtype)
+        return _tap_table(u, v, self.batch, self.image_size, dtype)
+
+    def _taps_for(self, dtype: torch.dtype) -> Taps:
         taps = self._taps.get(dtype)
         if taps is None:
+            if torch.compiler.is_compiling():  # computed in the graph, not kept
+                with torch.no_grad():
+                    return self._make_taps(dtype)
             # Kept tensors must be ordinary ones even when first made in inference mode: a later call
             # with autograd saves them for the backward.
             with torch.no_grad(), torch.inference_mode(False):
-                if dtype in _REDUCED:
-                    X, Y, w, cdt = self._own
-                else:  # float32/float64 features fix the camera's dtype in bev_warp: the same here
-                    probe = torch.empty(self.batch, 0, *self.image_size, dtype=dtype, device=self.device)
-                    X, Y, w, cdt = _bev_geometry(probe, self.image_size, self.bev_size, self._camera)
-                u, v = _coords(X, Y, w, self.image_size, cdt)
-                taps = self._taps[dtype] = _tap_table(u, v, self.batch, self.image_size, dtype)
+                taps = self._taps[dtype] = self._make_taps(dtype)
         return taps
 
-    def _scatter_for(self, dtype: torch.dtype, frames: int, wide: bool) -> tuple[Tensor, Tensor, Tensor]:
+    def _scatter_for(self, dtype: torch.dtype, frames: int, wide: bool) -> Scatter:
         """The table gradient's bags (:func:`_sampling._scatter_plan`) of the taps, kept like them.
 
         For one camera and ``frames`` frames: frame ``b``'s table rows all follow frame ``b - 1``'s, so
         the stable order of the batch is each frame's order shifted, the bags a sort would give.
         ``wide``: the batch's indices are int64.
         """
-        idx = self._taps_for(dtype)[0]
+        idx = self._taps_for(dtype).idx
         scatter = self._scatters.get(dtype)
         if scatter is None:
-            with torch.no_grad(), torch.inference_mode(False):
-                rows = self.batch * self.image_size[0] * self.image_size[1]
-                scatter = self._scatters[dtype] = _sampling._scatter_plan(idx, rows)
+            rows = self.batch * self.image_size[0] * self.image_size[1]
+            if torch.compiler.is_compiling():
+                with torch.no_grad():
+                    scatter = _sampling._scatter_plan(idx, rows)
+            else:
+                with torch.no_grad(), torch.inference_mode(False):
+                    scatter = self._scatters[dtype] = _sampling._scatter_plan(idx, rows)
         if frames == self.batch:
             return scatter
         order, bags, offsets = scatter
         if wide:
             bags, offsets = bags.long(), offsets.long()
-        return (
+        return Scatter(
             _per_frame(order, idx.numel(), frames),  # positions in the batch's flattened taps
             _per_frame(bags, idx.shape[0], frames),  # the batch's output rows
             _per_frame(offsets, idx.numel(), frames),  # bag starts
         )
 
-    def __call__(self, features: Tensor) -> Tensor:
-        """``(B, C, H, W)`` features → ``(B, M, C, H_B, W_B)``, channels-last strides, as :func:`bev_warp`."""
+    def __call__(self, features: Tensor, *, out: Tensor | None = None) -> Tensor:
+        """``(B, C, H, W)`` features → ``(B, M, C, H_B, W_B)``, channels-last strides, as :func:`bev_warp`.
+
+        ``out``: as :func:`bev_warp`'s (a tensor to write into; refused where autograd would record).
+        """
         features = _check_features(features)
         B = features.shape[0]
         if tuple(features.shape[2:]) != self.image_size:
@@ -415,7 +522,12 @@ class BEVWarpPlan:
             raise ValueError(f"features have batch size {B} but the plan was made for {self.batch} cameras")
         if features.device != self.device:
             raise ValueError(f"features are on {features.device} but the plan is on {self.device}")
-        idx, wts = self._taps_for(features.dtype)
+        taps = self._taps_for(features.dtype)
+        if out is not None:
+            shape = (B, self.num_planes, features.shape[1], *self.bev_size)
+            out = _check_out(out, shape, features, _records_graph(features))
+            return _gather_into(features, taps, self.batch != B, out)
+        idx, wts = taps
         H, W = self.image_size
         wide = B * H * W > _sampling._INT32_ROWS and idx.dtype == torch.int32
         if self.batch != B:  # one camera, B frames: the same taps in each frame's block of pixel rows
@@ -440,7 +552,7 @@ def bev_warp_plan(
     fv: ArgLike,
     uc: ArgLike | None = None,
     vc: ArgLike | None = None,
-    plane_heights: object = (0.0,),
+    plane_heights: PlaneHeightLike = (0.0,),
     bev_size: tuple[int, int] | None = None,
 ) -> BEVWarpPlan:
     r"""Precompute :func:`bev_warp` for fixed cameras: ``bev_warp_plan(size, *cam)(f) == bev_warp(f, *cam)``.
@@ -460,7 +572,7 @@ def bev_warp_plan(
     """
     isize = bev_size_tuple(image_size, name="image_size")
     size = isize if bev_size is None else bev_size_tuple(bev_size)
-    return BEVWarpPlan(isize, size, (height, pitch, fu, fv, uc, vc, plane_heights))
+    return BEVWarpPlan(isize, size, CameraArgs(height, pitch, fu, fv, uc, vc, plane_heights))
 
 
 def image_warp(
@@ -499,22 +611,22 @@ def image_warp(
     isize = bsize if image_size is None else bev_size_tuple(image_size, name="image_size")
     if not isinstance(plane_height, int | float) or isinstance(plane_height, bool):
         raise TypeError(f"plane_height must be a number, got {type(plane_height).__name__}")
-    cdt, h, th, fu_, fv_, uc_, vc_, ph = _camera(
-        bev_maps, height, pitch, fu, fv, uc, vc, (float(plane_height),), isize
-    )
-    hp = h.unsqueeze(-1) - ph
-    if not bool((hp != 0).all()):
-        raise ValueError(
-            "plane_height must differ from the camera height: a plane through the camera centre is seen "
-            "as a line and has no image of its own"
-        )
+    cam = _camera(bev_maps, CameraArgs(height, pitch, fu, fv, uc, vc, (float(plane_height),)), isize)
     c = lambda t: t.unsqueeze(-1)
-    Hm = _h._BHI(c(h), hp, c(torch.cos(th)), c(torch.sin(th)), c(fu_), c(fv_), c(uc_), c(vc_), bsize)
+    h = c(cam.height)
+    hp = h - cam.plane_heights
+    check_value(
+        hp != 0,
+        "plane_height must differ from the camera height: a plane through the camera centre is seen "
+        "as a line and has no image of its own",
+    )
+    th = c(cam.pitch)
+    Hm = _h._BHI(h, hp, torch.cos(th), torch.sin(th), c(cam.fu), c(cam.fv), c(cam.uc), c(cam.vc), bsize)
     # The third coordinate of _B H_I (u, v, 1) is 1 / depth: positive exactly where the ray meets the
     # plane in front of the camera.
     _check_matrices(Hm)
-    X, Y, w = _project(Hm, isize)
-    return _sample(bev_maps, X, Y, w, cdt)[:, 0]
+    X, Y, w = _project(Hm, isize, separable=True)  # _B H_I's first column is (·, 0, 0) too
+    return _sample(bev_maps, X, Y, w, cam.dtype)[:, 0]
 
 
 def bev_roi_mask(
@@ -564,7 +676,7 @@ def bev_roi_mask(
         raise ValueError(f"min_depth must be a positive finite number, got {min_depth!r}")
     Hm = _h.image_from_bev(height, pitch, fu, fv, uc, vc, bsize, float(plane_height))
     H, W = isize
-    X, Y, w = _project(Hm, bsize)
+    X, Y, w = _project(Hm, bsize, separable=True)
     front = w > 0
     w_safe = torch.where(front, w, torch.ones_like(w))
     u, v = X / w_safe, Y / w_safe

@@ -815,3 +815,147 @@ class TestModules:
 def test_warp_module_all_is_exported():
     for name in W_.__all__:
         assert getattr(g, name) is getattr(W_, name)
+
+
+# ------------------------------------------------------------------------------------------------
+# A plane at or above the camera; out=; torch.compile.
+# ------------------------------------------------------------------------------------------------
+
+
+def _ramp(B=1, H=48, W=64, dtype=f64):
+    """Channel 0: ones; channel 1: the image row index v (bilinear reads reproduce both exactly)."""
+    v = torch.arange(H, dtype=dtype).view(1, 1, H, 1).expand(B, 1, H, W)
+    return torch.cat([torch.ones(B, 1, H, W, dtype=dtype), v], 1).contiguous()
+
+
+class TestPlaneAtOrAboveTheCamera:
+    def test_plane_at_the_camera_height_repeats_the_horizon_row(self):
+        # Every point of the plane z = h lies at the camera's height: ahead of the camera its depth is
+        # positive and it projects onto the horizon row v_h = vc - fv tan(pitch) (pinhole, hand-derived).
+        # The ramp's channel 1 / channel 0 is the row read: v_h wherever anything is read.
+        h, th, fu, fv, vc = 5.0, 0.25, 56.0, 56.0, 24.0
+        out = g.bev_warp(_ramp(), h, th, fu, fv, plane_heights=(h,))[0, 0]
+        ones, rows = out[0], out[1]
+        v_h = vc - fv * math.tan(th)
+        read = ones > 0
+        assert int(read.sum()) > 100  # not zero: the horizon row is inside the image here
+        torch.testing.assert_close(rows[read], v_h * ones[read], rtol=0, atol=1e-9)
+        assert (rows[~read] == 0).all()
+
+    def test_plane_above_the_camera_is_seen_above_the_horizon(self):
+        h, th, fu, fv, vc = 1.5, 0.25, 56.0, 56.0, 24.0
+        out = g.bev_warp(_ramp(), h, th, fu, fv, plane_heights=(1.8,))[0, 0]
+        read = out[0] > 0.5
+        assert int(read.sum()) > 100
+        assert (out[1][read] / out[0][read] < vc - fv * math.tan(th)).all()
+
+    def test_horizon_outside_the_image_gives_zeros(self):
+        # Pitched down 60 degrees with fv = 56: v_h = 24 - 97 < -1, so nothing of the plane is read.
+        out = g.bev_warp(_ramp(), 5.0, math.pi / 3, 56.0, 56.0, plane_heights=(5.0,))
+        assert (out == 0).all()
+
+
+class TestOut:
+    @pytest.mark.parametrize("piece_bytes", [1 << 23, 3000, 200])  # whole planes, rows of a plane, 1 row
+    @pytest.mark.parametrize("channels_last", [False, True])
+    def test_out_holds_the_result(self, piece_bytes, channels_last, monkeypatch):
+        monkeypatch.setattr(S_, "_OUT_PIECE_BYTES", piece_bytes)
+        f = torch.randn(3, 5, 12, 16, dtype=f64)
+        if channels_last:
+            f = f.contiguous(memory_format=torch.channels_last)
+        cam = _cam(3, scale=1 / 32)
+        planes = (0.0, 1.1, 1.8)
+        ref_out = g.bev_warp(f, **cam, plane_heights=planes, bev_size=(10, 14))
+        for out in (torch.full((3, 3, 5, 10, 14), 7.0, dtype=f64), torch.full_like(ref_out, 7.0)):
+            got = g.bev_warp(f, **cam, plane_heights=planes, bev_size=(10, 14), out=out)
+            assert got is out and torch.equal(out, ref_out)
+
+    def test_plan_out_for_one_camera_and_for_a_batch(self, monkeypatch):
+        monkeypatch.setattr(S_, "_OUT_PIECE_BYTES", 3000)
+        f = torch.randn(3, 4, 12, 16)
+        cam1 = dict(height=6.0, pitch=0.6, fu=14.0, fv=14.0)
+        one = g.bev_warp_plan((12, 16), **cam1, plane_heights=(0.0, 1.5))
+        out = torch.empty(3, 2, 4, 12, 16)
+        assert one(f, out=out) is out
+        assert torch.equal(out, g.bev_warp(f, **cam1, plane_heights=(0.0, 1.5)))
+        cams = _cam(3, dtype=torch.float32, scale=1 / 32)
+        many = g.bev_warp_plan((12, 16), **cams, plane_heights=(0.0, 1.5))
+        many(f, out=out)
+        assert torch.equal(out, g.bev_warp(f, **cams, plane_heights=(0.0, 1.5)))
+
+    def test_out_in_half_precision(self):
+        f = torch.randn(2, 4, 12, 16).to(torch.bfloat16)
+        cam = _cam(2, dtype=torch.float32, scale=1 / 32)
+        out = torch.empty(2, 1, 4, 12, 16, dtype=torch.bfloat16)
+        assert torch.equal(g.bev_warp(f, **cam, out=out), g.bev_warp(f, **cam))
+
+    def test_exceptions(self):
+        f = torch.randn(2, 4, 12, 16)
+        cam = _cam(2, dtype=torch.float32, scale=1 / 32)
+        good = torch.empty(2, 1, 4, 12, 16)
+        with pytest.raises(ValueError, match=r"out must have shape \(2, 1, 4, 12, 16\)"):
+            g.bev_warp(f, **cam, out=torch.empty(2, 4, 12, 16))
+        with pytest.raises(TypeError, match="out must have the features' dtype"):
+            g.bev_warp(f, **cam, out=good.double())
+        with pytest.raises(TypeError, match="out must be a tensor"):
+            g.bev_warp(f, **cam, out=good.numpy())
+        with pytest.raises(RuntimeError, match="out= does not support automatic differentiation"):
+            g.bev_warp(f.requires_grad_(), **cam, out=good)
+        h = cam["height"].clone().requires_grad_()
+        with pytest.raises(RuntimeError, match="automatic differentiation"):
+            g.bev_warp(f.detach(), h, cam["pitch"], cam["fu"], cam["fv"], out=good)
+        with torch.no_grad():  # nothing is recorded: allowed
+            g.bev_warp(f, h, cam["pitch"], cam["fu"], cam["fv"], out=good)
+        plan = g.bev_warp_plan((12, 16), **cam)
+        with pytest.raises(RuntimeError, match="automatic differentiation"):
+            plan(f, out=good)
+        with pytest.raises(ValueError, match="out must have shape"):
+            plan(f.detach(), out=good[:1])
+
+
+@pytest.mark.slow
+class TestCompile:
+    """``torch.compile(fullgraph=True)`` traces bev_warp, its backward and the plan without a graph break."""
+
+    @staticmethod
+    def _compile(fn):
+        return torch.compile(fn, fullgraph=True, backend="aot_eager", dynamic=False)
+
+    def test_bev_warp_forward_and_backward(self):
+        cam = _cam(2, scale=1 / 32)
+        h, th = cam["height"].requires_grad_(), cam["pitch"].requires_grad_()
+        f = torch.randn(2, 3, 12, 16, dtype=f64, requires_grad=True)
+        gout = torch.randn(2, 2, 3, 12, 16, dtype=f64)
+
+        def fn(f, h, th):
+            return g.bev_warp(f, h, th, cam["fu"], cam["fv"], plane_heights=(0.0, 1.5))
+
+        grads = []
+        for run in (fn, self._compile(fn)):
+            out = run(f, h, th)
+            grads.append((out, *torch.autograd.grad((out * gout).sum(), (f, h, th))))
+        for a, b in zip(*grads, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+        explained = torch._dynamo.explain(fn)(f, h, th)
+        assert explained.graph_break_count == 0, explained.break_reasons
+
+    def test_bev_warp_value_checks_stay_in_the_graph(self):
+        fn = self._compile(lambda f, h: g.bev_warp(f, h, 0.5, 14.0, 14.0))
+        f = torch.randn(1, 2, 12, 16)
+        fn(f, torch.tensor([5.0]))
+        with pytest.raises(RuntimeError, match="camera arguments must be finite"):
+            fn(f, torch.tensor([float("nan")]))
+
+    @pytest.mark.parametrize("kept", [True, False])
+    def test_plan_forward_and_backward(self, kept):
+        plan = g.bev_warp_plan((12, 16), 6.0, 0.6, 14.0, 14.0, plane_heights=(0.0, 1.5))
+        f = torch.randn(3, 4, 12, 16, requires_grad=True)
+        if kept:  # taps and bags computed eagerly first, then read by the graph
+            plan(f).sum().backward()
+        fn = self._compile(lambda x: plan(x))
+        out = fn(f)
+        (gc,) = torch.autograd.grad(out.square().sum(), f)
+        ref_out = g.bev_warp(f, 6.0, 0.6, 14.0, 14.0, plane_heights=(0.0, 1.5))
+        (ge,) = torch.autograd.grad(ref_out.square().sum(), f)
+        torch.testing.assert_close(out, ref_out, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(gc, ge, rtol=1e-5, atol=1e-5)
