@@ -134,6 +134,7 @@ COMMANDS = [
     "evaluate",
     "model_info",
     "bench",
+    "calibrate",
 ]
 
 
