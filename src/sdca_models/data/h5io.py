@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +26,7 @@ __all__ = [
     "REQUIRED_KEYS",
     "SceneFormatError",
     "SceneInfo",
+    "atomic_path",
     "atomic_write_text",
     "check_map",
     "open_scene",
@@ -247,18 +248,26 @@ def temp_path(path: Path) -> Path:
     return path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temp file and a rename: the file is the old or the new one."""
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temp path (:func:`temp_path`) to write ``path`` through: renamed onto ``path`` when the block
+    ends, removed when it raises (an interrupt included), so ``path`` is the old file or the whole new one."""
     path = Path(path)
     tmp = temp_path(path)
     try:
-        tmp.write_text(text)
+        yield tmp
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (:func:`atomic_path`)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
 
 
 def write_scene(
@@ -294,9 +303,6 @@ def write_scene(
     validate_scene(arrays, path, check_maps=True)
     schema = {**REQUIRED_KEYS, **EXTRA_KEYS}
     path.parent.mkdir(parents=True, exist_ok=True)
-    # A unique hidden name in the destination folder (same file system, so the rename is atomic); h5py
-    # creates it with the usual umask permissions.
-    tmp = temp_path(path)
     opts: dict[str, object] = {}
     if compression == "gzip":
         opts = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
@@ -304,21 +310,17 @@ def write_scene(
         opts = {"compression": "lzf", "shuffle": True}
     elif compression is not None:
         raise ValueError(f"compression must be 'gzip', 'lzf' or None, got {compression!r}")
-    try:
-        with h5py.File(tmp, "w") as f:
-            for key, value in arrays.items():
-                arr = np.ascontiguousarray(value, dtype=schema[key][1])
-                kw = dict(opts) if (key != "image" or compress_image) else {}
-                if arr.ndim >= 1 and arr.size > 0:
-                    kw["chunks"] = (1, *arr.shape[1:]) if arr.ndim > 1 else (arr.shape[0],)
-                else:
-                    kw = {}
-                f.create_dataset(key, data=arr, **kw)
-            for k, v in (attrs or {}).items():
-                f.attrs[k] = v
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    # A unique hidden name in the destination folder (same file system, so the rename is atomic); h5py
+    # creates it with the usual umask permissions and has closed it before the rename.
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        for key, value in arrays.items():
+            arr = np.ascontiguousarray(value, dtype=schema[key][1])
+            kw = dict(opts) if (key != "image" or compress_image) else {}
+            if arr.ndim >= 1 and arr.size > 0:
+                kw["chunks"] = (1, *arr.shape[1:]) if arr.ndim > 1 else (arr.shape[0],)
+            else:
+                kw = {}
+            f.create_dataset(key, data=arr, **kw)
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v
     return path

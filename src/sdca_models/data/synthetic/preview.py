@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 import sdca_geom as g
-from sdca_models.data.h5io import open_scene, validate_scene
+from sdca_models.data.h5io import atomic_path, open_scene, validate_scene
 
 __all__ = ["preview"]
 
@@ -78,8 +78,9 @@ def preview(out_png: str | os.PathLike, root: str | os.PathLike, max_scenes: int
     fig.tight_layout()
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, out)
+    try:
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+    finally:
+        plt.close(fig)
     return out

@@ -59,7 +59,7 @@ DATASET_FILES = ("scene_*.h5", "splits.json", "synth_summary.json")
 #: What ``overwrite=True`` removes besides them: the preview and the temp files of a killed run.
 _LEFTOVERS = (
     "preview.png",
-    ".preview.png.tmp.png",
+    ".preview.png.*.tmp",
     ".scene_*.h5.*.tmp",
     ".splits.json.*.tmp",
     ".synth_summary.json.*.tmp",
