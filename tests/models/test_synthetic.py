@@ -550,6 +550,11 @@ class TestDatasetFolder:
             S.generate_dataset(tmp_path / "d", TINY, workers=0, progress=False)
         assert not (tmp_path / "d").exists()
 
+    def test_no_more_workers_than_scenes(self, tmp_path):
+        """workers=64 for one scene used to start a pool of 64 processes, each importing torch."""
+        summary = S.generate_dataset(tmp_path, replace(TINY, num_scenes=1), workers=64, progress=False)
+        assert summary["workers"] == 1
+
     @pytest.mark.slow
     def test_a_killed_run_leaves_only_complete_scene_files(self, tmp_path):
         """SIGKILL while the second scene file is being written (no handler runs): the first file is complete,

@@ -89,7 +89,8 @@ def generate_dataset(
     Args:
         out_dir: destination folder (created). Other files in it are left alone.
         cfg: the generator configuration.
-        workers: processes (default: ``min(2, cpu_count, num_scenes)``); 1 runs in this process.
+        workers: processes (default: ``min(2, cpu_count, num_scenes)``; never more than ``num_scenes``);
+            1 runs in this process.
         progress: show a tqdm bar.
         overwrite: replace a data set already in ``out_dir``: its scene files, ``splits.json``,
             ``synth_summary.json``, ``preview.png`` and a killed run's temp files are removed first, so
@@ -121,8 +122,8 @@ def generate_dataset(
     if overwrite:
         for p in sorted({*old, *(q for pat in _LEFTOVERS for q in out.glob(pat))}):
             p.unlink()
-    if workers is None:
-        workers = min(2, os.cpu_count() or 1, cfg.num_scenes)
+    # Never more processes than scenes (each would import torch for nothing).
+    workers = min(2, os.cpu_count() or 1, cfg.num_scenes) if workers is None else min(workers, cfg.num_scenes)
     jobs = [(cfg, i, str(out)) for i in range(cfg.num_scenes)]
     t0 = time.perf_counter()
     if workers <= 1:
