@@ -1,6 +1,6 @@
 """Baselines: the CC oracle's BEV-Transform against an independent pinhole projection + scipy bilinear
-sampling, the mass-preserving area ratio against finite differences, the point oracle against similar
-triangles, and the IV-Net adapters."""
+sampling, its renormalisation against a brute-force count inside the ground ROI, the mass-preserving area
+ratio against finite differences, the point oracle against similar triangles, and the IV-Net adapters."""
 
 from __future__ import annotations
 
@@ -18,7 +18,9 @@ from sdca_models.evaluation.baselines import (
     BASELINES,
     baseline_bev,
     homography_area_ratio,
+    iv_roi_mask,
     points_to_bev_density,
+    renormalise_to_roi,
     warp_density,
 )
 
@@ -88,7 +90,7 @@ def reference_warp(img: np.ndarray, cam, plane: float, bev_size) -> np.ndarray:
 
 class TestCCOracle:
     def test_matches_pinhole_and_bilinear_sampling(self, batch):
-        out = baseline_bev("cc-oracle", batch)
+        out = baseline_bev("cc-oracle-plain", batch)
         assert out.shape == batch["bev_map"].shape and out.dtype == torch.float32
         for b in range(out.shape[0]):
             ref = reference_warp(
@@ -166,10 +168,11 @@ class TestPointOracle:
 class _Stub(nn.Module):
     """A 'model' returning the batch's own maps and pose (magnified like BEV-Net)."""
 
-    def __init__(self, batch: dict, dh: float = 0.0):
+    def __init__(self, batch: dict, dh: float = 0.0, dth: float = 0.0):
         super().__init__()
         self.batch = batch
         self.dh = dh
+        self.dth = dth
         self.p = nn.Parameter(torch.zeros(()))
 
     def forward(self, image, camera, teacher_forcing=False):
@@ -179,7 +182,7 @@ class _Stub(nn.Module):
             "feet_map": 100 * b["feet_map"],
             "bev_map": 100 * b["bev_map"],
             "height": b["camera_height"] + self.dh,
-            "pitch": b["camera_angle"],
+            "pitch": b["camera_angle"] + self.dth,
         }
 
 
@@ -187,9 +190,11 @@ class TestIVNet:
     def test_perfect_iv_net_is_the_oracle(self, batch):
         stub = _Stub(batch)
         torch.testing.assert_close(baseline_bev("ivnet-head", batch, stub), baseline_bev("cc-oracle", batch))
-        torch.testing.assert_close(
-            baseline_bev("ivnet-feet", batch, stub), baseline_bev("feet-oracle", batch)
+        cam = g.GroundCamera.create(
+            batch["camera_height"], batch["camera_angle"], batch["camera_fu"], batch["camera_fv"], 48.0, 32.0
         )
+        feet = renormalise_to_roi(baseline_bev("feet-oracle", batch), batch["feet_map"], cam)
+        torch.testing.assert_close(baseline_bev("ivnet-feet", batch, stub), feet)
 
     def test_uses_the_predicted_pose(self, batch):
         off = baseline_bev("ivnet-head", batch, _Stub(batch, dh=2.0))
@@ -219,3 +224,120 @@ class TestIVNet:
         assert (
             out.shape == batch["bev_map"].shape and bool(torch.isfinite(out).all()) and float(out.min()) >= 0
         )
+
+
+# --------------------------------------------------------------------------------------------------
+# The paper's CC oracle (renormalised inside the ground ROI).
+# --------------------------------------------------------------------------------------------------
+
+
+def ground_of_pixels(u: np.ndarray, v: np.ndarray, h: float, th: float, fu, fv, uc, vc):
+    """The ground point (x, y) of each pixel's ray and whether it is in front of the camera."""
+    axis = np.array([math.cos(th), 0.0, -math.sin(th)])
+    right = np.array([0.0, -1.0, 0.0])
+    down = np.array([-math.sin(th), 0.0, -math.cos(th)])
+    d = axis + ((u - uc) / fu)[..., None] * right + ((v - vc) / fv)[..., None] * down
+    t = -h / np.where(d[..., 2] < 0, d[..., 2], -1e-300)
+    return t * d[..., 0], t * d[..., 1], d[..., 2] < 0
+
+
+def brute_force_roi(cam, image_size, bev_size) -> np.ndarray:
+    """Pixels whose ground point lies in the BEV map's pixel area, from the pinhole model above."""
+    h, th, fu, fv, uc, vc = cam
+    H, W = image_size
+    H_B, W_B = bev_size
+    v, u = np.meshgrid(np.arange(H, dtype=float), np.arange(W, dtype=float), indexing="ij")
+    x, y, front = ground_of_pixels(u, v, h, th, fu, fv, uc, vc)
+    _, _, s = bev_world(h, th, fv, vc, bev_size)
+    uB, vB = W_B / 2 - y / s, H_B / 2 - (x - h / math.tan(th)) / s
+    return front & (uB >= -0.5) & (uB < W_B - 0.5) & (vB >= -0.5) & (vB < H_B - 0.5)
+
+
+def nearest_bev_pixel(x0: float, y0: float, cam, bev_size) -> tuple[int, int]:
+    h, th, _, fv, _, vc = cam
+    x, y, _ = bev_world(h, th, fv, vc, bev_size)
+    return np.unravel_index(np.argmin((x - x0) ** 2 + (y - y0) ** 2), bev_size)
+
+
+def one_person_batch(h=8.0, th=0.6, size=(96, 128), dx=1.5, y0=-1.0, head_height=1.75, sigma=2.0):
+    """A batch of one image with one person whose head is ``head_height`` above the feet."""
+    cam = g.GroundCamera.from_fov(h, th, size)
+    fu, fv = float(cam.fu[0]), float(cam.fv[0])
+    numbers = (h, th, fu, fv, size[1] / 2, size[0] / 2)
+    x0 = h / math.tan(th) + dx
+    uh, vh, _ = pinhole(np.array([x0, y0, head_height]), *numbers)
+    uf, vf, _ = pinhole(np.array([x0, y0, 0.0]), *numbers)
+    head = torch.tensor([[[uh, vh]]], dtype=torch.float64)
+    feet = torch.tensor([[[uf, vf]]], dtype=torch.float64)
+    batch = {
+        "image": torch.zeros(1, 3, *size),
+        "head_map": g.render_heatmap(head, size, sigma=sigma).float(),
+        "feet_map": g.render_heatmap(feet, size, sigma=sigma).float(),
+        "bev_map": torch.zeros(1, 1, *size),
+        "head_points": head.float(),
+        "feet_points": feet.float(),
+        "feet_visible": torch.ones(1, 1, dtype=torch.bool),
+        "num_people": torch.tensor([1]),
+        "camera_height": torch.tensor([h]),
+        "camera_angle": torch.tensor([th]),
+        "camera_fu": torch.tensor([fu]),
+        "camera_fv": torch.tensor([fv]),
+    }
+    return batch, numbers, (x0, y0)
+
+
+class TestPaperCCOracle:
+    def test_roi_matches_a_brute_force_back_projection(self, batch):
+        size = tuple(batch["image"].shape[-2:])
+        cam = g.GroundCamera.create(
+            batch["camera_height"], batch["camera_angle"], batch["camera_fu"], batch["camera_fv"], 48.0, 32.0
+        )
+        roi = iv_roi_mask(cam, size, size)
+        for b in range(roi.shape[0]):
+            ref = brute_force_roi(cam_numbers(batch, b), size, size)
+            assert 0 < ref.sum() < ref.size
+            assert int((roi[b, 0].numpy() != ref).sum()) <= 2  # points within rounding of the border
+
+    def test_renormalisation_keeps_the_count_inside_the_roi(self, batch):
+        out = baseline_bev("cc-oracle", batch).double()
+        plain = baseline_bev("cc-oracle-plain", batch).double()
+        size = tuple(batch["image"].shape[-2:])
+        for b in range(out.shape[0]):
+            roi = brute_force_roi(cam_numbers(batch, b), size, size)
+            count = float(batch["head_map"][b, 0].double().numpy()[roi].sum())
+            assert count > 0.5
+            assert float(out[b].sum()) == pytest.approx(count, rel=1e-4)
+            # the same map up to one factor, which is not 1: the plain warp changes the mass
+            factor = float(out[b].sum() / plain[b].sum())
+            torch.testing.assert_close(out[b], plain[b] * factor, rtol=1e-6, atol=1e-9)
+            assert abs(factor - 1) > 0.05
+
+    @pytest.mark.parametrize("name", ["cc-oracle", "cc-oracle-plain", "cc-oracle-jacobian"])
+    def test_a_head_at_the_plane_lands_on_its_feet(self, name):
+        one, numbers, (x0, y0) = one_person_batch(head_height=1.75)
+        out = baseline_bev(name, one)[0, 0].double()
+        size = tuple(out.shape)
+        cam = g.GroundCamera.create(*numbers).to(torch.float64)
+        feet = cam.world_to_bev(torch.tensor([[[x0, y0]]], dtype=torch.float64), size)[0, 0]
+        # The warp stretches the blob along the ray, so its peak is within a pixel's diagonal of the feet
+        # and its centre of mass within 0.75 pixel; a head 30 cm lower lands more than 2 pixels away.
+        peak = torch.tensor(np.unravel_index(int(out.argmax()), size)[::-1], dtype=torch.float64)
+        assert float((peak - feet).norm()) <= math.sqrt(2)
+        v, u = torch.meshgrid(torch.arange(size[0]).double(), torch.arange(size[1]).double(), indexing="ij")
+        centre = torch.stack([(out * u).sum(), (out * v).sum()]) / out.sum()
+        assert float((centre - feet).norm()) < 0.75
+        low, _, _ = one_person_batch(head_height=1.45)
+        low_out = baseline_bev(name, low)[0, 0].double()
+        low_centre = torch.stack([(low_out * u).sum(), (low_out * v).sum()]) / low_out.sum()
+        assert float((low_centre - feet).norm()) > 2.0
+
+    def test_a_head_point_at_the_plane_lands_on_its_feet(self):
+        one, numbers, (x0, y0) = one_person_batch(head_height=1.75)
+        out = baseline_bev("cc-oracle-points", one, sigma=2.0)
+        size = tuple(out.shape[-2:])
+        assert np.unravel_index(int(out[0, 0].argmax()), size) == nearest_bev_pixel(x0, y0, numbers, size)
+
+    def test_a_map_without_mass_stays_empty(self):
+        one, _, _ = one_person_batch()
+        one["head_map"] = torch.zeros_like(one["head_map"])
+        assert float(baseline_bev("cc-oracle", one).abs().sum()) == 0.0

@@ -45,7 +45,7 @@ def dataset(data):
 
 class TestEvaluate:
     def test_batched_equals_single_image_calls(self, dataset):
-        res = evaluate(baseline_predictor("cc-oracle"), dataset, batch_size=5)
+        res = evaluate(baseline_predictor("cc-oracle-plain"), dataset, batch_size=5)
         assert len(res.rows) == len(dataset)
         from sdca_models.evaluation.baselines import warp_density
 
