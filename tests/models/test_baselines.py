@@ -1,6 +1,7 @@
 """Baselines: the CC oracle's BEV-Transform against an independent pinhole projection + scipy bilinear
 sampling, its renormalisation against a brute-force count inside the ground ROI, the mass-preserving area
-ratio against finite differences, the point oracle against similar triangles, and the IV-Net adapters."""
+ratio against finite differences, the point oracle against similar triangles, the DET adapter and the
+pseudo-detector against the feet they come from, and the IV-Net adapters."""
 
 from __future__ import annotations
 
@@ -16,10 +17,14 @@ from torch import nn
 import sdca_geom as g
 from sdca_models.evaluation.baselines import (
     BASELINES,
+    MODEL_BASELINES,
+    PseudoDetector,
     baseline_bev,
+    boxes_to_bev_density,
     homography_area_ratio,
     iv_roi_mask,
     points_to_bev_density,
+    pseudo_boxes,
     renormalise_to_roi,
     warp_density,
 )
@@ -227,7 +232,7 @@ class TestIVNet:
 
 
 # --------------------------------------------------------------------------------------------------
-# The paper's CC oracle (renormalised inside the ground ROI).
+# The paper's CC oracle (renormalised inside the ground ROI) and the DET pipeline.
 # --------------------------------------------------------------------------------------------------
 
 
@@ -341,3 +346,120 @@ class TestPaperCCOracle:
         one, _, _ = one_person_batch()
         one["head_map"] = torch.zeros_like(one["head_map"])
         assert float(baseline_bev("cc-oracle", one).abs().sum()) == 0.0
+
+
+class TestDET:
+    def test_pseudo_boxes_stand_on_the_feet_with_the_papers_aspect(self):
+        head = torch.tensor([[40.0, 10.0], [70.0, 50.0]])
+        feet = torch.tensor([[42.0, 40.0], [71.0, 60.0]])
+        th = 0.7
+        boxes = pseudo_boxes(head, feet, th)
+        np.testing.assert_allclose((boxes[:, 0] + boxes[:, 2]) / 2, [42.0, 71.0])  # bottom centre = feet
+        np.testing.assert_allclose(boxes[:, 3], [40.0, 60.0])
+        np.testing.assert_allclose(boxes[:, 1], [10.0, 50.0])  # top at the head
+        np.testing.assert_allclose(boxes[:, 2] - boxes[:, 0], np.array([30.0, 10.0]) / (3 * math.cos(th)))
+
+    def test_a_box_maps_its_bottom_centre_to_the_feet(self):
+        one, numbers, (x0, y0) = one_person_batch(dx=2.0, y0=1.5)
+        cam = g.GroundCamera.create(*numbers)
+        uf, vf = one["feet_points"][0, 0].tolist()
+        box = torch.tensor([[uf - 6.0, vf - 25.0, uf + 6.0, vf, 0.9], [10.0, 10.0, 20.0, 40.0, 0.2]])
+        out = boxes_to_bev_density([box], cam, (96, 128), sigma=2.0)
+        assert float(out.sum()) == pytest.approx(1.0, abs=1e-5)  # the low-score box is left out
+        assert np.unravel_index(int(out[0, 0].argmax()), (96, 128)) == nearest_bev_pixel(
+            x0, y0, numbers, (96, 128)
+        )
+        # and the pseudo-detector's own box of this person does the same
+        det = baseline_bev(
+            "det-pseudo", one, sigma=2.0, detector=PseudoDetector(false_positives=0, noise=0, recall=1)
+        )
+        torch.testing.assert_close(det, out)
+
+    def test_a_perfect_pseudo_detector_gives_the_ground_truth_points(self, batch):
+        perfect = PseudoDetector(
+            recall=1.0, occluded_recall=1.0, min_height=0.0, false_positives=0.0, noise=0.0
+        )
+        out = baseline_bev("det-pseudo", batch, sigma=2.5, detector=perfect)
+        H, W = batch["image"].shape[-2:]
+        for b in range(out.shape[0]):
+            n = int(batch["num_people"][b])
+            boxes = pseudo_boxes(
+                batch["head_points"][b, :n], batch["feet_points"][b, :n], float(batch["camera_angle"][b])
+            )
+            inside = (boxes[:, 0] >= 0) & (boxes[:, 1] >= 0) & (boxes[:, 2] <= W) & (boxes[:, 3] <= H)
+            assert int(inside.sum()) >= 1
+            ref = g.render_heatmap(batch["bev_points"][b : b + 1, :n][:, inside].double(), (H, W), sigma=2.5)
+            # the box's bottom centre sits on the feet annotation, whose BEV point the data set stores
+            torch.testing.assert_close(out[b : b + 1].double(), ref, atol=2e-5, rtol=0)
+
+    def test_recall_false_positives_and_noise(self):
+        h, th, size = 10.0, 0.5, (384, 512)
+        cam = g.GroundCamera.from_fov(h, th, size)
+        numbers = (h, th, float(cam.fu[0]), float(cam.fv[0]), 256.0, 192.0)
+        rng = np.random.default_rng(0)
+        x = h / math.tan(th) + rng.uniform(-3, 3, 2000)
+        y = rng.uniform(-4, 4, 2000)
+        uh, vh, _ = pinhole(np.stack([x, y, np.full_like(x, 1.75)], -1), *numbers)
+        uf, vf, _ = pinhole(np.stack([x, y, np.zeros_like(x)], -1), *numbers)
+        head = torch.tensor(np.stack([uh, vh], -1))
+        feet = torch.tensor(np.stack([uf, vf], -1))
+        boxes = pseudo_boxes(head, feet, th)
+        inside = (boxes[:, 0] > 0) & (boxes[:, 1] > 0) & (boxes[:, 2] < 512) & (boxes[:, 3] < 384)
+        head, feet = head[inside], feet[inside]
+        n = len(feet)
+        assert n > 1000 and float((boxes[inside, 3] - boxes[inside, 1]).min()) > 0.05 * 384
+        found = len(PseudoDetector(recall=0.6, false_positives=0, noise=0).boxes(head, feet, cam, size))
+        assert abs(found / n - 0.6) < 4 * math.sqrt(0.6 * 0.4 / n)
+        occluded = torch.zeros(n, dtype=torch.bool)
+        found = len(
+            PseudoDetector(occluded_recall=0.3, false_positives=0, noise=0).boxes(
+                head, feet, cam, size, occluded
+            )
+        )
+        assert abs(found / n - 0.3) < 4 * math.sqrt(0.3 * 0.7 / n)
+        none, small = torch.zeros(0, 2), g.GroundCamera.from_fov(h, th, (48, 64))
+        fps = PseudoDetector(false_positives=400.0).boxes(none, none, small, (48, 64))
+        assert abs(len(fps) - 400) < 4 * math.sqrt(400)  # Poisson(400)
+        # false positives stand on the ground region of interest, sized for a person there
+        roi = brute_force_roi((h, th, float(small.fu[0]), float(small.fv[0]), 32.0, 24.0), (48, 64), (48, 64))
+        u, v = ((fps[:, 0] + fps[:, 2]) / 2).round().long(), fps[:, 3].round().long()
+        unclipped = (fps[:, 3] < 48) & (fps[:, 0] > 0) & (fps[:, 2] < 64)
+        assert bool(torch.from_numpy(roi)[v[unclipped].clamp(max=47), u[unclipped].clamp(max=63)].all())
+        noisy = PseudoDetector(recall=1.0, false_positives=0, noise=0.05).boxes(head, feet, cam, size)
+        hgt = feet[:, 1] - head[:, 1]
+        du = ((noisy[:, 0] + noisy[:, 2]) / 2 - feet[:, 0]) / hgt
+        dv = (noisy[:, 3] - feet[:, 1]) / hgt
+        assert float(du.std()) == pytest.approx(0.05 / math.sqrt(2), rel=0.1)
+        assert float(dv.std()) == pytest.approx(0.05, rel=0.1)
+
+    def test_draws_do_not_depend_on_the_batch(self, batch):
+        det = PseudoDetector(recall=0.5, false_positives=2.0)
+        whole = baseline_bev("det-pseudo", batch, detector=det)
+        for b in range(whole.shape[0]):
+            single = {k: v[b : b + 1] for k, v in batch.items()}
+            torch.testing.assert_close(baseline_bev("det-pseudo", single, detector=det), whole[b : b + 1])
+        assert not torch.equal(whole, baseline_bev("det-pseudo", batch, detector=PseudoDetector(seed=1)))
+
+    def test_predicted_pose(self, batch):
+        assert "det-pseudo-pred-pose" in MODEL_BASELINES
+        det = PseudoDetector(noise=0.0)
+        ref = baseline_bev("det-pseudo", batch, detector=det)
+        torch.testing.assert_close(
+            baseline_bev("det-pseudo-pred-pose", batch, _Stub(batch), detector=det), ref
+        )
+        # On the ground plane the camera height only scales the BEV grid: the BEV pixels of the feet do
+        # not change with it (the metres do, on the ground truth's grid); the pitch moves them.
+        same = baseline_bev("det-pseudo-pred-pose", batch, _Stub(batch, dh=2.0), detector=det)
+        torch.testing.assert_close(same, ref, atol=1e-5, rtol=0)
+        off = baseline_bev("det-pseudo-pred-pose", batch, _Stub(batch, dth=0.05), detector=det)
+        assert float((off - ref).abs().max()) > 1e-3
+        with pytest.raises(ValueError, match="needs a trained model"):
+            baseline_bev("det-pseudo-pred-pose", batch)
+
+    def test_bad_settings(self):
+        with pytest.raises(ValueError, match="recall"):
+            PseudoDetector(recall=1.5)
+        with pytest.raises(ValueError, match="noise"):
+            PseudoDetector(noise=float("nan"))
+        with pytest.raises(ValueError, match="one \\(K, 5\\) tensor per camera"):
+            boxes_to_bev_density([], g.GroundCamera.from_fov(5.0, 0.5, (32, 32)), (32, 32))

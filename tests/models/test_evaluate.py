@@ -244,6 +244,12 @@ class TestCLIMistakes:
         "device cuda:99": (["--device", "cuda:99"], "--device"),
         "NaN plane height": (["--plane-height", "nan"], "--plane-height"),
         "sigma 0": (["--sigma", "0"], "--sigma"),
+        "recall above 1": (["--baseline", "det-pseudo", "--det-recall", "1.5"], "--det-recall"),
+        "negative false positives": (
+            ["--baseline", "det-pseudo", "--det-false-positives", "-1"],
+            "--det-false",
+        ),
+        "NaN box noise": (["--baseline", "det-pseudo", "--det-noise", "nan"], "--det-noise"),
         "out is a file": (["--out", "{file}"], "--out"),
         "missing data": (["--data", "{missing}"], "--data"),
         "unknown split": (["--split", "banana"], "banana"),

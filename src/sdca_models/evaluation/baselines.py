@@ -27,14 +27,27 @@ point lies in the BEV map), :func:`renormalise_to_roi`.
   (feet) map, warped at 1.75 m (ground) with its *predicted* pose, renormalised inside the ROI of the
   predicted pose as the authors' IV2BEV task does.
 
+**DET.** "The bottom center of each bounding box is used as the feet location ... converted to world
+coordinates in BEV using :math:`{}_I H_B^{-1}`" (§5.2). :func:`boxes_to_bev_density` is that adapter for the
+boxes ``(x1, y1, x2, y2, score)`` of any detector; :class:`PseudoDetector` makes boxes from the annotations
+as the pseudo ground truth the paper's Faster R-CNN was fine-tuned on (aspect ratio :math:`1/(3\cos\theta)`),
+with a configurable recall, false positives and localisation noise.
+
+* ``det-pseudo`` — pseudo-detector boxes, BEV with the GT pose.
+* ``det-pseudo-pred-pose`` — the same boxes, BEV with a trained BEV-Net's predicted pose (the paper's DET
+  rows use "the pretrained pose branch used by BEV-Net").
+
 Every function returns BEV densities (people per BEV pixel, not magnified) ``(B, 1, H_B, W_B)``; a pose
 that is predicted gives a map on that pose's BEV grid, scored on the ground truth's (as BEV-Net's own).
-``docs/training.md`` lists the baselines.
+``docs/training.md`` lists the baselines and the pseudo-detector's defaults.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
@@ -46,10 +59,14 @@ __all__ = [
     "CC_PLANE_HEIGHT",
     "MODEL_BASELINES",
     "PAPER_BASELINES",
+    "PseudoDetector",
     "baseline_bev",
+    "box_feet",
+    "boxes_to_bev_density",
     "homography_area_ratio",
     "iv_roi_mask",
     "points_to_bev_density",
+    "pseudo_boxes",
     "renormalise_to_roi",
     "warp_density",
 ]
@@ -66,15 +83,18 @@ BASELINES: dict[str, str] = {
     "cc-oracle-points": "GT head points mapped to the BEV at 1.75 m with the GT pose, rendered as Gaussians",
     "feet-oracle": "GT feet map warped to the BEV on the ground with the GT pose",
     "gt-bev": "the GT BEV map itself (the protocol's ceiling for BEV maps)",
+    "det-pseudo": "pseudo-detector boxes from the annotations (aspect 1/(3 cos θ), missed people, false "
+    "positives, noise), feet at the bottom centre, BEV with the GT pose",
+    "det-pseudo-pred-pose": "det-pseudo with the model's predicted pose",
     "ivnet-head": "the model's IV head map warped at 1.75 m with its predicted pose, renormalised inside "
     "the ROI (paper's IV-Net (Head))",
     "ivnet-feet": "the model's IV feet map warped on the ground with its predicted pose, renormalised "
     "inside the ROI (paper's IV-Net (Feet))",
 }
 #: Baselines that need a trained model.
-MODEL_BASELINES = ("ivnet-head", "ivnet-feet")
+MODEL_BASELINES = ("det-pseudo-pred-pose", "ivnet-head", "ivnet-feet")
 #: The baselines that are the paper's rows (Table 1), as the authors' code computes them.
-PAPER_BASELINES = ("cc-oracle", "ivnet-head", "ivnet-feet")
+PAPER_BASELINES = ("cc-oracle", "ivnet-head", "ivnet-feet", "det-pseudo-pred-pose")
 
 
 def homography_area_ratio(homography: Tensor, bev_size: tuple[int, int]) -> Tensor:
@@ -223,6 +243,194 @@ def renormalise_to_roi(bev: Tensor, density: Tensor, camera: g.GroundCamera) -> 
     return (bev.double() * factor.view(-1, 1, 1, 1)).to(bev.dtype)
 
 
+def box_feet(boxes: Tensor) -> Tensor:
+    """The feet of person boxes ``(K, 4+)`` ``(x1, y1, x2, y2, ...)``: their bottom centres ``(K, 2)``."""
+    if boxes.dim() != 2 or boxes.shape[-1] < 4:
+        raise ValueError(f"boxes must have shape (K, 4) or (K, 5), got {tuple(boxes.shape)}")
+    return torch.stack([(boxes[:, 0] + boxes[:, 2]) / 2, boxes[:, 3]], -1)
+
+
+def boxes_to_bev_density(
+    boxes: Sequence[Tensor],
+    camera: g.GroundCamera,
+    bev_size: tuple[int, int],
+    sigma: float = 5.0,
+    score_threshold: float = 0.5,
+) -> Tensor:
+    """The DET pipeline (paper §5.2): person boxes of any detector → feet → BEV → BEV density.
+
+    The feet of a box are its bottom centre (:func:`box_feet`), mapped to the BEV by
+    :math:`{}_I H_B^{-1}` of ``camera`` (:func:`sdca_geom.image_to_bev` on the ground) and rendered as
+    σ-Gaussians like the ground truth; each kept box counts one person. Boxes whose score is below
+    ``score_threshold`` and feet above the horizon are left out.
+
+    Args:
+        boxes: one ``(K_b, 5)`` tensor ``(x1, y1, x2, y2, score)`` per image (``(K_b, 4)``: all scores 1),
+            image pixels.
+        camera: the ``B`` cameras (intrinsics in pixels of the detector's image).
+        bev_size: ``(H_B, W_B)``.
+        sigma: Gaussian σ in BEV pixels (the data set's).
+        score_threshold: the lowest score kept.
+
+    Returns:
+        ``(B, 1, H_B, W_B)`` float32.
+    """
+    B = camera.batch_size
+    if len(boxes) != B:
+        raise ValueError(f"boxes must hold one (K, 5) tensor per camera ({B}), got {len(boxes)}")
+    kept = []
+    for b in boxes:
+        b = torch.as_tensor(b, dtype=torch.float64).reshape(-1, b.shape[-1] if b.dim() else 5)
+        if b.shape[-1] >= 5:
+            b = b[b[:, 4] >= score_threshold]
+        kept.append(box_feet(b))
+    K = max((len(f) for f in kept), default=0)
+    feet = torch.zeros(B, max(K, 1), 2, dtype=torch.float64)
+    for i, f in enumerate(kept):
+        feet[i, : len(f)] = f
+    counts = torch.tensor([len(f) for f in kept])
+    return points_to_bev_density(feet, counts, camera, 0.0, bev_size, sigma)
+
+
+@dataclass(frozen=True)
+class PseudoDetector:
+    r"""Person boxes made from head and feet annotations, as a fine-tuned detector would find them.
+
+    A box spans the head to the feet with the aspect ratio (width / height) :math:`1/(3\cos\theta)` of the
+    pseudo ground truth the paper's Faster R-CNN was fine-tuned on (§5.2): top at the head, bottom centre
+    at the feet. Each person is found with probability ``recall`` (``occluded_recall`` when the feet are
+    hidden), times ``height / (min_height · H)`` for boxes shorter than ``min_height`` of the image; each
+    edge of a found box moves by a Gaussian of ``noise`` × its height; ``false_positives`` boxes per image
+    (Poisson mean) stand at random points of the ground ROI, sized for a person 1.75 m tall there. Boxes
+    are clipped to the image (a detector sees what is in it); people whose box misses the image are not
+    found. Scores: uniform in [0.5, 1].
+
+    Draws are deterministic per image: the generator is seeded with ``seed`` and a checksum of the image's
+    annotations, so results do not depend on the batch size or order.
+
+    Defaults (``docs/training.md``): recall 0.85 and 0.5 for occluded people, from the miss rates of
+    fine-tuned two-stage detectors on pedestrians (≈ 15 % on CityPersons' reasonable subset, ≈ 50 % under
+    heavy occlusion); small people fade below 5 % of the image height (≈ 19 px at 384 rows, where
+    detectors' miss rates climb); 0.5 false positives per image and edges within 5 % of the box height,
+    typical of such a detector at a 0.5 score threshold.
+    """
+
+    recall: float = 0.85
+    occluded_recall: float = 0.5
+    min_height: float = 0.05
+    false_positives: float = 0.5
+    noise: float = 0.05
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("recall", "occluded_recall"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise ValueError(f"PseudoDetector.{name} must lie in [0, 1], got {v!r}")
+        for name in ("min_height", "false_positives", "noise"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"PseudoDetector.{name} must be a finite number >= 0, got {v!r}")
+
+    def boxes(
+        self,
+        head_points: Tensor,
+        feet_points: Tensor,
+        camera: g.GroundCamera,
+        image_size: tuple[int, int],
+        visible: Tensor | None = None,
+        bev_size: tuple[int, int] | None = None,
+    ) -> Tensor:
+        """The boxes of one image: ``(K', 5)`` float64 ``(x1, y1, x2, y2, score)``.
+
+        Args:
+            head_points, feet_points: ``(K, 2)`` annotated image points ``(u, v)``.
+            camera: the image's camera (batch of 1; its pitch sets the aspect ratio, its geometry the
+                false positives).
+            image_size: ``(H, W)``.
+            visible: ``(K,)`` bool, the feet are visible (default all).
+            bev_size: ``(H_B, W_B)`` of the ground ROI for false positives (default ``image_size``).
+        """
+        H, W = (int(v) for v in image_size)
+        head = torch.as_tensor(head_points, dtype=torch.float64).reshape(-1, 2)
+        feet = torch.as_tensor(feet_points, dtype=torch.float64).reshape(-1, 2)
+        K = len(feet)
+        vis = torch.ones(K, dtype=torch.bool) if visible is None else torch.as_tensor(visible).reshape(-1)
+        cam = camera.to(torch.float64)
+        gen = torch.Generator().manual_seed(self._image_seed(head, feet))
+        boxes = pseudo_boxes(head, feet, float(cam.pitch[0]))
+        heights = boxes[:, 3] - boxes[:, 1]
+        p = torch.where(vis.bool(), torch.tensor(self.recall), torch.tensor(self.occluded_recall)).double()
+        if self.min_height > 0:
+            p = p * (heights / (self.min_height * H)).clamp(0.0, 1.0)
+        found = torch.rand(K, generator=gen, dtype=torch.float64) < p
+        jitter = torch.randn(K, 4, generator=gen, dtype=torch.float64) * (self.noise * heights[:, None])
+        boxes = (boxes + jitter)[found]
+        fp = self._false_positives(cam, (H, W), bev_size or (H, W), gen)
+        boxes = torch.cat([boxes, fp])
+        x1, y1 = boxes[:, 0].clamp(0, W), boxes[:, 1].clamp(0, H)
+        x2, y2 = boxes[:, 2].clamp(0, W), boxes[:, 3].clamp(0, H)
+        keep = (x2 > x1) & (y2 > y1)
+        scores = 0.5 + 0.5 * torch.rand(len(boxes), generator=gen, dtype=torch.float64)
+        return torch.stack([x1, y1, x2, y2, scores], -1)[keep]
+
+    def _image_seed(self, head: Tensor, feet: Tensor) -> int:
+        data = torch.cat([head, feet]).to(torch.float32).numpy().tobytes()
+        return (zlib.crc32(data) ^ (int(self.seed) * 0x9E3779B1)) & 0x7FFFFFFF
+
+    def _false_positives(
+        self,
+        cam: g.GroundCamera,
+        image_size: tuple[int, int],
+        bev_size: tuple[int, int],
+        gen: torch.Generator,
+    ) -> Tensor:
+        n = int(torch.poisson(torch.tensor([float(self.false_positives)]), generator=gen)[0])
+        if n == 0:
+            return torch.zeros(0, 4, dtype=torch.float64)
+        roi = iv_roi_mask(cam, image_size, bev_size)[0, 0]
+        where = torch.nonzero(roi)
+        if len(where) == 0:
+            return torch.zeros(0, 4, dtype=torch.float64)
+        pick = where[torch.randint(len(where), (n,), generator=gen)].double()
+        feet = torch.stack([pick[:, 1], pick[:, 0]], -1)
+        ground, _ = cam.image_to_world(feet[None])
+        # a person 1.75 m tall (below a camera that is lower than that: half the camera height)
+        tall = min(CC_PLANE_HEIGHT, 0.5 * float(cam.height[0]))
+        head, _ = cam.world_to_image(ground, plane_height=tall)
+        return pseudo_boxes(head[0], feet, float(cam.pitch[0]))
+
+
+def pseudo_boxes(head_points: Tensor, feet_points: Tensor, pitch: float) -> Tensor:
+    r"""The authors' pseudo ground-truth boxes ``(K, 4)`` from head and feet image points ``(K, 2)``.
+
+    Top at the head's row, bottom at the feet's, centred on the feet's column, width
+    ``(v_feet - v_head) / (3 cos θ)`` (aspect ratio :math:`1/(3\cos\theta)`, paper §5.2); the bottom centre
+    is the feet point. A height below one pixel is taken as one pixel.
+    """
+    head = torch.as_tensor(head_points, dtype=torch.float64).reshape(-1, 2)
+    feet = torch.as_tensor(feet_points, dtype=torch.float64).reshape(-1, 2)
+    h = (feet[:, 1] - head[:, 1]).clamp_min(1.0)
+    w = h / (3.0 * math.cos(pitch))
+    return torch.stack([feet[:, 0] - w / 2, feet[:, 1] - h, feet[:, 0] + w / 2, feet[:, 1]], -1)
+
+
+def _pseudo_detections(batch: Mapping[str, Tensor], detector: PseudoDetector) -> list[Tensor]:
+    cam = _camera(batch).to(torch.float64)
+    size = tuple(batch["image"].shape[-2:])
+    bev_size = tuple(batch["bev_map"].shape[-2:])
+    out = []
+    for b in range(cam.batch_size):
+        n = int(batch["num_people"][b])
+        vis = batch["feet_visible"][b, :n] if "feet_visible" in batch else None
+        out.append(
+            detector.boxes(
+                batch["head_points"][b, :n], batch["feet_points"][b, :n], cam[b], size, vis, bev_size
+            )
+        )
+    return out
+
+
 def _camera(batch: Mapping[str, Tensor]) -> g.GroundCamera:
     from sdca_models.data import camera_from_batch
 
@@ -238,6 +446,7 @@ def baseline_bev(
     plane_height: float = CC_PLANE_HEIGHT,
     sigma: float = 5.0,
     magnification: float = 100.0,
+    detector: PseudoDetector | None = None,
 ) -> Tensor:
     """The BEV density ``(B, 1, H_B, W_B)`` that baseline ``name`` (:data:`BASELINES`) predicts for a batch.
 
@@ -247,8 +456,9 @@ def baseline_bev(
             ``head_points``, ``feet_points``, ``feet_visible``, ``num_people``).
         model: a :class:`sdca_models.network.bevnet.BEVNet` for :data:`MODEL_BASELINES` (run in eval mode).
         plane_height: the head plane of the CC baselines (m).
-        sigma: σ (BEV pixels) of ``cc-oracle-points``.
+        sigma: σ (BEV pixels) of ``cc-oracle-points`` and the DET rows.
         magnification: the model's output magnification ``m``.
+        detector: the pseudo-detector of the ``det-pseudo`` rows (default :class:`PseudoDetector()`).
     """
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(BASELINES)}")
@@ -269,6 +479,9 @@ def baseline_bev(
         return warp_density(batch["feet_map"], cam, 0.0, bev_size)
     if name == "gt-bev":
         return batch["bev_map"].clone()
+    if name == "det-pseudo":
+        boxes = _pseudo_detections(batch, detector or PseudoDetector())
+        return boxes_to_bev_density(boxes, cam, bev_size, sigma)
     if model is None:
         raise ValueError(f"baseline {name!r} needs a trained model (a checkpoint)")
     was_training = model.training
@@ -280,6 +493,9 @@ def baseline_bev(
     pred_cam = cam.with_pose(
         out["height"].detach().cpu().to(cam.dtype), out["pitch"].detach().cpu().to(cam.dtype)
     )
+    if name == "det-pseudo-pred-pose":
+        boxes = _pseudo_detections(batch, detector or PseudoDetector())
+        return boxes_to_bev_density(boxes, pred_cam, bev_size, sigma)
     which = "head" if name == "ivnet-head" else "feet"
     key = f"{which}_map"
     if key not in out:

@@ -30,6 +30,10 @@ def _check_args(args: argparse.Namespace, needs_model: bool) -> None:
     check_count("--pictures", args.pictures, 0, "the number of pictures to draw")
     check_number("--plane-height", args.plane_height, "the head plane in metres", low=0.0, high=10.0)
     check_number("--sigma", args.sigma, "a Gaussian sigma in BEV pixels", low=0.0, high=1000.0, low_open=True)
+    check_number("--det-recall", args.det_recall, "a share of people", low=0.0, high=1.0)
+    check_number("--det-occluded-recall", args.det_occluded_recall, "a share of people", low=0.0, high=1.0)
+    check_number("--det-false-positives", args.det_false_positives, "boxes per image", low=0.0, high=1e4)
+    check_number("--det-noise", args.det_noise, "a share of the box height", low=0.0, high=10.0)
     check_device("--device", args.device)
     if args.out is not None:
         check_out_dir("--out", args.out)
@@ -41,7 +45,7 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from sdca_models.data import CityUHKBEV
-    from sdca_models.evaluation.baselines import BASELINES, MODEL_BASELINES
+    from sdca_models.evaluation.baselines import BASELINES, MODEL_BASELINES, PseudoDetector
     from sdca_models.evaluation.evaluate import (
         baseline_predictor,
         evaluate,
@@ -53,6 +57,13 @@ def _run(args: argparse.Namespace) -> int:
 
     needs_model = args.baseline is None or args.baseline in MODEL_BASELINES
     _check_args(args, needs_model)
+    detector = PseudoDetector(
+        recall=args.det_recall,
+        occluded_recall=args.det_occluded_recall,
+        false_positives=args.det_false_positives,
+        noise=args.det_noise,
+        seed=args.det_seed,
+    )
     try:
         cfg = EvalConfig(teacher_forcing=args.teacher_forcing, gt_from=args.gt_from)
         ds = CityUHKBEV(args.data, split=args.split, protocol=args.protocol, split_file=args.split_file)
@@ -74,6 +85,8 @@ def _run(args: argparse.Namespace) -> int:
         opts = {"plane_height": args.plane_height, "sigma": args.sigma}
         if args.baseline in MODEL_BASELINES:
             opts["magnification"] = magnification
+        if args.baseline.startswith("det-pseudo"):
+            opts["detector"] = detector
         predictor = baseline_predictor(args.baseline, model, **opts)
     if args.out is not None:
         out = Path(args.out)
@@ -147,7 +160,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split-file", default=None)
     p.add_argument("--baseline", default=None, choices=sorted(BASELINES))
     p.add_argument("--plane-height", type=float, default=1.75, help="head plane of the CC baselines (m)")
-    p.add_argument("--sigma", type=float, default=5.0, help="BEV sigma (px) of cc-oracle-points")
+    p.add_argument(
+        "--sigma", type=float, default=5.0, help="BEV sigma (px) of cc-oracle-points and the det rows"
+    )
+    det = p.add_argument_group("pseudo-detector of the det-pseudo rows (docs/training.md)")
+    det.add_argument("--det-recall", type=float, default=0.85, help="share of people found (0.85)")
+    det.add_argument(
+        "--det-occluded-recall", type=float, default=0.5, help="share found when the feet are hidden (0.5)"
+    )
+    det.add_argument(
+        "--det-false-positives", type=float, default=0.5, help="false boxes per image, mean (0.5)"
+    )
+    det.add_argument(
+        "--det-noise", type=float, default=0.05, help="box-edge noise, share of the box height (0.05)"
+    )
+    det.add_argument("--det-seed", type=int, default=0, help="random seed (0)")
     p.add_argument("--teacher-forcing", action="store_true", help="warp with the GT pose (diagnostic)")
     p.add_argument(
         "--gt-from",
