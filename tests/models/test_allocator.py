@@ -14,6 +14,9 @@ import pytest
 
 from sdca_models.app import allocator
 
+# Sets process-wide native allocator settings: a crash fails one test, not the suite (tests/conftest.py).
+pytestmark = pytest.mark.isolated
+
 glibc = pytest.mark.skipif(allocator._mallopt() is None, reason="the policy acts on glibc only")
 
 # Minor page faults of each of 24 allocate-fill-free rounds of a 64 MiB tensor (16384 pages of 4 KiB).
@@ -118,6 +121,8 @@ def test_sdca_command_applies_the_policy(monkeypatch):
 
 
 def test_benchmark_tables_name_the_policy():
-    from sdca_models.benchmarks_warp import allocator_info
+    from tests.models.test_bench_warp import harness
+
+    allocator_info = harness.allocator_info
 
     assert allocator_info().startswith(allocator.describe())

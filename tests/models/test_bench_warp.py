@@ -1,43 +1,56 @@
-"""Tests of the warp benchmark's machinery (sdca_models.benchmarks_warp): what it times and reports."""
+"""Tests of the warp benchmark: the harness in ``benchmarks/`` and the package's ``sdca bench warp``."""
 
 from __future__ import annotations
 
-import argparse
+import importlib.util
 import json
 import os
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 
-from sdca_models import benchmarks_warp as bw
+from sdca_models.app.cli import main
+from sdca_models.app.commands import bench as core
+
+_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "warp_harness.py"
+_spec = importlib.util.spec_from_file_location("warp_harness", _PATH)
+harness = importlib.util.module_from_spec(_spec)
+sys.modules.setdefault("warp_harness", harness)
+_spec.loader.exec_module(harness)
 
 
 def test_timing_runs_at_torchs_thread_count():
-    # torch.utils.benchmark.Timer defaults to ONE thread; the issue asks for torch's default threads.
+    # torch.utils.benchmark.Timer defaults to ONE thread; the benchmark times at torch's threads.
     seen = []
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        bw.time_blocks({"probe": lambda: seen.append(torch.get_num_threads())}, 1, 1, lambda _: None)
+        core.time_blocks({"probe": lambda: seen.append(torch.get_num_threads())}, 1, 1, lambda _: None)
     finally:
         torch.set_num_threads(threads)
     assert seen and set(seen) == {2}
 
 
-def test_every_method_computes_the_same_warp():
-    # Independent implementations (grid_sample in both layouts, Kornia, a naive gather) agree with
-    # bev_warp on a small problem; Kornia differs only behind the camera, where it has no depth test.
-    p = bw.make_problem(B=2, C=4, H=12, W=16)
-    diffs = bw.check_agreement(p)
-    assert set(diffs) == {bw.OURS_CL, bw.OURS_PLAN, bw.GS_CAT, bw.GS_CL, bw.GS_EXP, bw.KORNIA, bw.NAIVE}
-    for name, d in diffs.items():
-        if name != bw.KORNIA:
-            assert d < 2e-4, (name, d)
-    ms = bw.methods(p)
-    out = ms[bw.OURS]["fwd"]()
-    assert out.shape == (2, p["M"], 4, 12, 16)
-    assert torch.equal(ms[bw.OURS_CL]["fwd"](), out) and torch.equal(ms[bw.OURS_PLAN]["fwd"](), out)
-    for name in (bw.OURS, bw.OURS_CL, bw.OURS_PLAN, bw.GS_CAT):
+def test_every_method_computes_the_same_warp_and_its_error_is_measured():
+    # Independent implementations (grid_sample in both layouts, Kornia, a naive gather) against the
+    # float64 grid_sample reference; Kornia differs only behind the camera (no depth test). bev_warp's
+    # float32 result is within 1e-5 of the reference (the sentence the tables used to assert unmeasured).
+    p = core.make_problem(2, 4, 12, 16)
+    ms = harness.methods(p)
+    errs = harness.errors(p, ms)
+    assert set(errs) == set(ms) - {harness.FLOOR}
+    assert errs[harness.OURS] < 1e-5 and errs[harness.OURS_PLAN] < 1e-5 and errs[harness.OURS_OUT] < 1e-5
+    for name, e in errs.items():
+        if name != harness.KORNIA:
+            assert e < 2e-4, (name, e)
+    ref = harness.reference64(p)
+    assert ref.dtype == torch.float64 and ref.shape == (2, p["M"], 4, 12, 16)
+    out = ms[harness.OURS]["fwd"]()
+    assert torch.equal(ms[harness.OURS_CL]["fwd"](), out) and torch.equal(ms[harness.OURS_PLAN]["fwd"](), out)
+    assert torch.equal(ms[harness.OURS_OUT]["fwd"](), out)
+    for name in (harness.OURS, harness.OURS_CL, harness.OURS_PLAN, harness.GS_CAT, harness.GS_EXP):
         ms[name]["fb"]()  # forward+backward runs
 
 
@@ -49,62 +62,42 @@ def _fake(times_ms: dict[str, tuple[float, float | None]]) -> dict:
     }
 
 
-def test_targets_verdicts_follow_the_ratios():
+def test_verdicts_follow_the_ratios():
     r = _fake(
         {
-            bw.OURS: (100.0, 300.0),
-            bw.GS_CAT: (240.0, 1000.0),
-            bw.GS_EXP: (400.0, 1200.0),
-            bw.FLOOR: (60.0, None),
-            bw.OURS_CL: (80.0, 280.0),
-            bw.GS_CL: (200.0, 1100.0),
+            harness.OURS: (100.0, 300.0),
+            harness.GS_CAT: (240.0, 1000.0),
+            harness.GS_EXP: (400.0, 1500.0),
+            harness.FLOOR: (60.0, None),
         }
     )
-    text = bw.targets(r)
-    assert "2.40× (**not met**)" in text  # 240 / 100 against 2.5
-    assert "3.33× (met)" in text  # 1000 / 300 against 3
-    assert "1.67× (met)" in text  # 100 / 60 within 2
-    assert "4.00×" in text  # the floor's bound: 240 / 60
-    assert "forward 2.50×" in text and "forward+backward 3.57×" in text  # 200 / 80, 1000 / 280
+    retain = harness.verdicts("retain", "bevnet", r)
+    assert [(round(v, 2), ok) for _, v, ok in retain] == [(2.4, False), (3.33, False), (1.67, True)]
+    system = harness.verdicts("system", "bevnet", r)
+    assert [(round(v, 2), ok) for _, v, ok in system] == [(1.67, False), (3.33, False)]
+    small = harness.verdicts("system", "small", r)  # against grid_sample on the expanded input
+    assert [(round(v, 2), ok) for _, v, ok in small] == [(4.0, True), (5.0, True)]
 
 
-def test_readme_parts_per_memory_policy(tmp_path):
-    # Each policy's run replaces only its own part; text outside the section is kept; an old
-    # single-run section is replaced by the two-part layout.
+def test_readme_keeps_one_section_per_machine_kind(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(
-        f"# Benchmarks\n\nintro\n\n{bw.MARK_BEGIN}\nold single run\n{bw.MARK_END}\n\n### Notes\nkept\n"
+        f"# Benchmarks\n\nintro\n\n{harness.MARK_BEGIN}\n<!-- bench_warp:retain:begin -->\nold layout\n"
+        f"<!-- bench_warp:retain:end -->\n{harness.MARK_END}\n\n### Notes\nkept\n"
     )
-    bw.write_readme(readme, "RETAIN TABLE 1", "cmd-r", "retain")
+    harness.write_readme(readme, "xeon-avx512", "XEON 1")
+    harness.write_readme(readme, "xeon-avx2", "XEON AVX2")
+    harness.write_readme(readme, "xeon-avx512", "XEON 2")
     s = readme.read_text()
-    assert "old single run" not in s and "RETAIN TABLE 1" in s and "Command: `cmd-r`" in s
-    assert "Not run yet: `SDCA_MALLOC=system python benchmarks/bench_warp.py`." in s
+    assert "old layout" not in s and "XEON 1" not in s and "XEON 2" in s and "XEON AVX2" in s
     assert s.startswith("# Benchmarks\n\nintro\n\n") and s.endswith("### Notes\nkept\n")
-    bw.write_readme(readme, "SYSTEM TABLE", "cmd-s", "system")
-    bw.write_readme(readme, "RETAIN TABLE 2", "cmd-r2", "retain")
-    s = readme.read_text()
-    assert "RETAIN TABLE 1" not in s and "RETAIN TABLE 2" in s and "SYSTEM TABLE" in s
-    assert s.index("RETAIN TABLE 2") < s.index("SYSTEM TABLE") < s.index("### Notes")
-    assert s.count(bw.MARK_BEGIN) == 1 and s.count("<!-- bench_warp:system:begin -->") == 1
-    with pytest.raises(ValueError, match="policy must be one of"):
-        bw.write_readme(readme, "x", "c", "hugepages")
+    assert s.count(harness.MARK_BEGIN) == 1 and s.count("<!-- bench_warp:kind:xeon-avx512:begin -->") == 1
 
 
-def test_results_are_named_for_the_run_policy(tmp_path, monkeypatch):
-    # A run under glibc's default must not overwrite the retained-heap run's JSON and plot.
-    fake = {"machine": {}, "workloads": {}}
-    monkeypatch.setattr(bw, "run", lambda **kw: fake)
-    monkeypatch.setattr(bw, "table", lambda r: "TABLE")
-    monkeypatch.setattr(bw, "plot", lambda r, path: path.write_bytes(b"png"))
-    args = argparse.Namespace(threads=None, quick=False, workloads=None, write=False, no_write=False)
-    args.out_dir = tmp_path
-    for retaining, stem in ((False, "bench_warp_system"), (True, "bench_warp")):
-        monkeypatch.setattr(bw.allocator, "retaining", lambda r=retaining: r)
-        assert bw.main_from_args(args, "cmd") == 0
-        assert json.loads((tmp_path / "results" / f"{stem}.json").read_text()) == fake
-        assert (tmp_path / "results" / f"{stem}.png").exists()
-    s = (tmp_path / "README.md").read_text()
-    assert s.count("TABLE") == 2 and "Not run yet" not in s
+def test_machine_kind_names_cpu_and_isa():
+    mi = harness.machine_info("avx2")
+    assert mi["isa"] == "avx2" and mi["isa_env"] == harness.AVX2_ENV
+    assert harness.kind_slug(mi).endswith("-avx2") and " " not in harness.kind_slug(mi)
 
 
 def test_peak_memory_and_the_profilers_stderr(capfd):
@@ -113,7 +106,47 @@ def test_peak_memory_and_the_profilers_stderr(capfd):
         os.write(2, b"USDT:2026 profiler_start\nkept line\n")
         return torch.ones(1 << 20)  # 4 MiB, held until fn's result is dropped
 
-    peak = bw.forward_peak_bytes(fn)
+    peak = harness.forward_peak_bytes(fn)
     err = capfd.readouterr().err
     assert peak >= 4 * 2**20
     assert "kept line" in err and "USDT" not in err and "STAGE" not in err
+
+
+@pytest.fixture
+def tiny_bench(monkeypatch):
+    """``sdca bench warp`` on a tiny problem, each method called once instead of timed."""
+    monkeypatch.setattr(core, "WORKLOADS", {"bevnet": (1, 4, 6, 8), "small": (1, 4, 6, 8)})
+
+    def once(fns, rounds, per_block, progress):
+        for fn in fns.values():
+            fn()
+        return {k: dict(median_s=1e-3, min_s=1e-3, max_s=1e-3, n=1, number=1) for k in fns}
+
+    monkeypatch.setattr(core, "time_blocks", once)
+
+
+def test_sdca_bench_warp_writes_only_where_told(tiny_bench, tmp_path, monkeypatch, capsys):
+    # Without --quick and without --out it prints the table and writes nothing, in whatever folder.
+    monkeypatch.chdir(tmp_path)
+    assert main(["bench", "warp"]) == 0
+    assert "| sdca bev_warp |" in capsys.readouterr().out
+    assert list(tmp_path.iterdir()) == []
+    out = tmp_path / "sub" / "warp.json"
+    assert main(["bench", "warp", "--workloads", "small", "--out", str(out)]) == 0
+    assert [p.relative_to(tmp_path) for p in tmp_path.rglob("*")] == [Path("sub"), Path("sub/warp.json")]
+    saved = json.loads(out.read_text())
+    assert set(saved) == {"small"} and core.OURS in saved["small"]["fwd"]
+
+
+def test_sdca_bench_warp_user_errors(tiny_bench, tmp_path, capsys):
+    assert main(["bench", "warp", "--out", str(tmp_path)]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert main(["bench", "warp", "--threads", "0"]) == 2
+    assert "--threads" in capsys.readouterr().err
+
+
+def test_help_and_tables_do_not_name_issues(tiny_bench, capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", "warp", "--help"])
+    assert "issue" not in capsys.readouterr().out.lower()
+    assert "issue" not in core.table({"small": {"shape": (1, 4, 6, 8), **_fake({core.OURS: (1.0, 2.0)})}})
