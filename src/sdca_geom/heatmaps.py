@@ -149,7 +149,7 @@ class BEVPoints(NamedTuple):
 def bev_points(
     feet_points: Tensor, camera: GroundCamera, bev_size: tuple[int, int], valid: Tensor | None = None
 ) -> BEVPoints:
-    r"""Annotated feet in the image → BEV pixels :math:`{}_I H_B^{-1} q` and world metres (paper §3.3).
+    r"""Annotated feet in the image → BEV pixels :math:`{}_I H_B^{-1} q` (inverse of paper eq. 4) and metres.
 
     Args:
         feet_points: ``(B, N, 2)`` image pixels ``(u, v)`` of the feet, in pixels of the image that the

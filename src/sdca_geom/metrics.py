@@ -1,7 +1,7 @@
 r"""The SDCA evaluation protocol of BEV-Net (paper §3.4, Table 1).
 
-* :func:`chamfer_distance`: localisation error ``D`` in metres between predicted and ground-truth people;
-  ``D_n = D / (2 d_0)``.
+* :func:`chamfer_distance` (paper eq. 6): localisation error ``D`` in metres between predicted and
+  ground-truth people; ``D_n = D / (2 d_0)``.
 * :func:`mask_iou`: IoU of the local-risk masks, per image.
 * :func:`evaluate_sdca`: the four Table 1 columns per image — BEV heatmap MSE, Chamfer ``D`` (and
   ``D_n``), local-risk IoU and the global-risk squared error — from predicted and ground-truth BEV maps and
@@ -52,7 +52,7 @@ def _nearest(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def chamfer_distance(pred: Tensor, gt: Tensor, empty_distance: float = EMPTY_DISTANCE) -> Tensor:
-    r"""Chamfer distance between two sets of ground-plane points, in metres (paper §3.4).
+    r"""Chamfer distance between two sets of ground-plane points, in metres (paper eq. 6).
 
     .. math::
         D(\hat X, X) = \frac{1}{M}\sum_i \min_j \lVert \hat x_i - x_j\rVert
