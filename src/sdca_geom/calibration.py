@@ -786,6 +786,15 @@ def calibrate_ground_points(
         a :class:`Calibration` with ``method="ground-points"``; ``extra`` holds ``roll_deg`` (of the
         unconstrained decomposition) and ``mirrored``.
 
+    Example:
+        >>> cam = GroundCamera.from_fov(torch.tensor([6.0], dtype=torch.float64), 0.5, (384, 512))
+        >>> world = torch.tensor([[[8.0, 2.0], [12.0, -3.0], [20.0, 4.0], [15.0, 0.0]]], dtype=torch.float64)
+        >>> uv, _ = cam.world_to_image(world)
+        >>> plan = world[0] + torch.tensor([100.0, 50.0], dtype=torch.float64)  # a shifted floor plan
+        >>> c = calibrate_ground_points(uv[0], plan, cam.fu[0], cam.fv[0], cam.uc[0], cam.vc[0])
+        >>> round(c.height, 6), round(c.pitch, 6)
+        (6.0, 0.5)
+
     Raises:
         ValueError: fewer than 4 points, shapes that differ, non-finite values, or (nearly) collinear
             points.

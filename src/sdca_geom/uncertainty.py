@@ -124,6 +124,10 @@ def probability_closer(distance: Tensor, sd: Tensor, safe_distance: float = 1.5)
     Args:
         distance, sd: metres, broadcastable tensors (e.g. from :func:`ground_distance_sd`).
         safe_distance: ``d0`` in metres (1.5 m, the paper's).
+
+    Example:
+        >>> probability_closer(torch.tensor([1.0, 1.5, 2.0]), torch.tensor([0.0, 0.5, 0.0]))
+        tensor([1.0000, 0.5000, 0.0000], dtype=torch.float64)
     """
     if not (isinstance(safe_distance, int | float) and math.isfinite(safe_distance) and safe_distance > 0):
         raise ValueError(f"safe_distance: expected a positive number of metres, got {safe_distance!r}")

@@ -173,11 +173,20 @@ def test_head_feet_bad_input_exits_2(tmp_path, scene_subset, capsys):
     assert "--head-height" in capsys.readouterr().err
     assert main([*argv, "--fov", "0", "40"]) == 2
     assert "--fov" in capsys.readouterr().err
+    assert main([*argv, "--focal", "-5", "100"]) == 2
+    assert "--focal" in capsys.readouterr().err
+    same = ["calibrate", "head-feet", str(bad), "--image-size", "384", "512", "--out", str(bad)]
+    assert main(same) == 2
+    assert "is an input file" in capsys.readouterr().err
+    assert bad.read_text().startswith("image,head_u")  # the user's file is untouched
+    model = ["calibrate", "model", str(path), "--checkpoint", str(tmp_path / "none.pt"), "--out", str(out)]
+    assert main(model) == 2
+    assert "--checkpoint" in capsys.readouterr().err
 
 
 def test_ground_points_command_on_an_image(tmp_path):
     h, th = 5.5, math.radians(28.0)
-    cam = g.GroundCamera.from_fov(h, th, (240, 320))
+    cam = g.GroundCamera.create(h, th, 300.0, 310.0, 150.0, 130.0)  # not the default intrinsics
     world = torch.tensor(
         [[[6.0, 2.0], [9.0, -3.0], [15.0, 4.0], [12.0, 0.0], [7.0, -1.0]]], dtype=torch.float64
     )
@@ -201,6 +210,12 @@ def test_ground_points_command_on_an_image(tmp_path):
         "320",
         "--image",
         str(img),
+        "--focal",
+        "300",
+        "310",
+        "--principal",
+        "150",
+        "130",
         "--out",
         str(out),
         "--quiet",
@@ -208,10 +223,12 @@ def test_ground_points_command_on_an_image(tmp_path):
     assert main(argv) == 0
     d = json.loads(out.read_text())
     assert d["method"] == "ground-points" and d["n_pairs"] == 5
+    assert (d["fu"], d["fv"], d["uc"], d["vc"]) == (300, 310, 150, 130)
     assert d["height_m"] == pytest.approx(h, rel=1e-6) and d["pitch_deg"] == pytest.approx(28.0, abs=1e-5)
     assert io.imread(out.with_suffix(".png")).ndim == 3
 
 
+@pytest.mark.slow
 def test_model_command(tmp_path):
     from sdca_models.network.bevnet import build_bevnet
     from sdca_models.training.checkpoint import FORMAT, atomic_save
