@@ -191,6 +191,9 @@ class Calibration:
     def from_dict(d: Mapping[str, Any]) -> Calibration:
         """Rebuild from :meth:`to_dict`'s form (e.g. a parsed calibration file).
 
+        The per-pair inlier mask is not part of the file: the rebuilt ``inliers`` only has the right
+        count (``n_inliers``). Keys beyond the documented ones are kept in ``extra``.
+
         Raises:
             ValueError: a wrong ``format``, a missing key, or a value of the wrong type or outside its
                 domain; the message names the key.
