@@ -3,26 +3,25 @@
 Why. glibc serves every request above its mmap threshold (at most 32 MiB) with a fresh ``mmap`` and
 returns it with ``munmap`` on free. PyTorch's CPU allocator does not cache, so every large tensor
 (BEV-Net's 432 MiB BEV feature maps, their gradients, the backbone's activations) is faulted in page
-by page, 4 KiB at a time, at every step: allocating and filling the warp's output takes ~99 ms on fresh
-pages and ~28 ms on retained ones. With ``M_MMAP_MAX = 0`` every request comes from the heap, and with
+by page, 4 KiB at a time, at every step, and the first touch of those pages costs several times the
+writing of them. With ``M_MMAP_MAX = 0`` every request comes from the heap, and with
 a large ``M_TRIM_THRESHOLD`` freed memory stays there for the next step (what the caching allocators
 PyTorch uses on GPUs, or a preloaded jemalloc/tcmalloc, do too).
 
-Measured on the 2-core Xeon (``benchmarks/README.md``, ``docs/training.md``): the paper's ``bevnet``
-trains 1.8x faster on the CPU (B = 8: 52 vs 97 s per step) and ``bevnet-small`` ~1.14x faster;
-``bev_warp``'s forward at the BEV-Net workload drops from ~160 ms to ~55 ms.
+The training and warp timings with and without it are in ``benchmarks/README.md`` and
+``docs/training.md``.
 
 Cost. Freed blocks are reused, not returned, so the peak resident memory grows: PyTorch allocates
-with ``posix_memalign(64)``, which asks glibc 2.36 for slightly more than a freed block of the same
-size holds, so a repeated allocation takes fresh heap until freed neighbours coalesce. Measured peaks:
-``bevnet`` at B = 8 21.3 vs 16.3 GiB, ``bevnet-small`` 2.7-2.9 vs 2.6-2.8 GiB, a loop of BEV-Net-sized warps
-2.2 vs 1.4 GiB. Where memory is tight, ``SDCA_MALLOC=system`` keeps glibc's defaults.
+with ``posix_memalign(64)``, which asks glibc for slightly more than a freed block of the same size
+holds, so a repeated allocation takes fresh heap until freed neighbours coalesce (the peaks measured
+are in ``docs/training.md``). Where memory is tight, ``SDCA_MALLOC=system`` keeps glibc's defaults.
 
 Scope. It is a process-wide choice, so only the programs apply it: the ``sdca`` console command and
 the benchmark scripts call :func:`configure` once at start; importing ``sdca_geom`` or
 ``sdca_models`` never changes the allocator. A library user can get the same with
 ``GLIBC_TUNABLES=glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=2147483647`` or by calling
-:func:`configure` in their own program. Other C libraries (musl, macOS) are left as they are.
+:func:`configure` in their own program, or pass ``out=`` to :func:`sdca_geom.bev_warp` to reuse one
+output tensor. Other C libraries (musl, macOS) are left as they are.
 """
 
 from __future__ import annotations
