@@ -15,12 +15,13 @@ unchecked internals. There are two kinds of checks (the policy is ``docs/geometr
   ===============================  ===========================================================================
   eager, tensor on the CPU         read on the host (nothing to wait for): ``ValueError`` naming the argument,
                                    what was expected and the offending values, during the call
-  eager, tensor on an accelerator  ``torch._assert_async``: the call returns at once; a failing check raises
-                                   ``RuntimeError`` with the same sentence (no values) at the next
-                                   synchronisation (on CUDA a device-side assert, after which the CUDA
-                                   context is unusable)
-  ``torch.compile`` (any device)   ``torch._assert_async`` inside the graph (no graph break); on the CPU the
-                                   compiled call raises ``RuntimeError`` with the sentence
+  eager, tensor on CUDA (or MPS,   ``torch._assert_async`` with the sentence: the call returns at once; a
+  torch >= 2.13)                   failing check raises ``RuntimeError`` at the next synchronisation (on CUDA
+                                   a device-side assert, after which the CUDA context is unusable; run with
+                                   ``SDCA_CHECKS=sync`` for the ``ValueError``); other devices: host read
+  ``torch.compile``                ``torch._assert_async`` inside the graph (no graph break) on the CPU, CUDA
+                                   and MPS (>= 2.13); the compiled CPU call raises ``RuntimeError`` with the
+                                   sentence; on a device without the assert kernel nothing is checked
   ===============================  ===========================================================================
 
 The switch (process-wide): the environment variable ``SDCA_CHECKS`` read at import — ``1``/``on`` (the
@@ -144,6 +145,15 @@ def checks(mode: CheckMode | bool) -> Iterator[None]:
 # --------------------------------------------------------------------------------------------------
 
 
+# aten::_assert_async has a CUDA kernel, and an MPS kernel from torch 2.13 on.
+_MPS_ASYNC_ASSERT = torch.__version__ >= (2, 13)
+
+
+def _has_async_assert(kind: str) -> bool:
+    """Whether an accelerator of this kind checks ``torch._assert_async`` on the device."""
+    return kind == "cuda" or (kind == "mps" and _MPS_ASYNC_ASSERT)
+
+
 def _describe(values: Tensor, ok: Tensor) -> str:
     """The offending values in one short phrase (all values when there are few)."""
     v = values.detach()
@@ -168,13 +178,14 @@ def check_value(
     """
     if _MODE == "off":
         return
-    if torch.compiler.is_compiling():
-        torch._assert_async(ok.all(), message)
-        return
     kind = ok.device.type
+    if torch.compiler.is_compiling():
+        if kind == "cpu" or _has_async_assert(kind):  # elsewhere the graph cannot hold the assert
+            torch._assert_async(ok.all(), message)
+        return
     if kind == "meta":  # no values to check
         return
-    if kind == "cpu" or _MODE == "sync":
+    if kind == "cpu" or _MODE == "sync" or not _has_async_assert(kind):
         if not bool(ok.all()):
             if got is None:
                 raise error(message)

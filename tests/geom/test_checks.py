@@ -2,6 +2,8 @@
 public function of the geometry modules rejects a wrong shape naming the argument."""
 
 import math
+import subprocess
+import sys
 import warnings
 
 import pytest
@@ -145,6 +147,34 @@ class TestValueChecks:
         monkeypatch.setenv(C.CHECKS_ENV, "banana")
         with pytest.warns(RuntimeWarning, match="SDCA_CHECKS must be one of"):
             assert C._mode_from_env() == "on"
+
+
+_CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+
+@_CUDA
+def test_cuda_eager_check_does_not_wait_and_fails_at_the_next_synchronisation():
+    # A device-side assert leaves the CUDA context unusable: run it in a child process.
+    code = (
+        "import torch, sdca_geom as g\n"
+        "s = g.bev_scale(torch.tensor([-5.0], device='cuda'), 0.5, 400.0, 192.0, 48)\n"
+        "print('returned', flush=True)\n"
+        "torch.cuda.synchronize()\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.stdout.startswith("returned") and run.returncode != 0
+    assert "RuntimeError" in run.stderr
+
+
+@_CUDA
+def test_cuda_sync_mode_reads_on_the_host():
+    with g.checks("sync"), pytest.raises(ValueError, match=r"height must be > 0, got \[-5.0\]"):
+        g.bev_scale(torch.tensor([-5.0], device="cuda"), 0.5, 400.0, 192.0, 48)
+
+
+def test_device_kinds_with_an_async_assert():
+    assert C._has_async_assert("cuda") and not C._has_async_assert("cpu")
+    assert not C._has_async_assert("xpu")  # read on the host instead
 
 
 # --------------------------------------------------------------------------------------------------
