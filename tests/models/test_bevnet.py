@@ -574,13 +574,6 @@ class TestGradients:
 # torch.compile
 # ------------------------------------------------------------------------------------------------
 
-#: Graph breaks left in sdca_geom under a BEV-Net forward (``torch._dynamo.explain``); none is in the
-#: network room. Remove the xfail below when sdca_geom's warp compiles without them.
-SDCA_GEOM_BREAKS = (
-    "sdca_geom/warp.py _check_matrices and sdca_geom/_sampling.py _project read a tensor back to the "
-    "host (bool(tensor)): Tensor.item() graph breaks"
-)
-
 
 def _compile_inputs():
     image = torch.randn(2, 3, H, W, generator=torch.Generator().manual_seed(5))
@@ -589,25 +582,10 @@ def _compile_inputs():
 
 class TestCompile:
     @pytest.mark.slow
-    def test_no_graph_break_in_the_network_room(self):
-        # Every break dynamo finds in a forward (camera from the field of view, and a given camera)
-        # lies in sdca_geom, not in sdca_models: the network's own code traces as one graph.
-        torch.manual_seed(0)
-        net = build_bevnet("bevnet-tiny").eval()
-        for args in _compile_inputs():
-            torch._dynamo.reset()
-            with torch.no_grad():
-                ex = torch._dynamo.explain(net)(*args)
-            for b in ex.break_reasons:
-                frame = b.user_stack[-1]
-                assert "sdca_models" not in Path(frame.filename).parts, (frame, b.reason)
-        torch._dynamo.reset()
-
-    @pytest.mark.slow
-    @pytest.mark.xfail(strict=True, reason=SDCA_GEOM_BREAKS)
     def test_forward_compiles_fullgraph(self):
-        # One graph for the whole forward (aot_eager: dynamo's capture and AOT autograd's trace, no C++
-        # toolchain needed), with the eager outputs.
+        # One graph for the whole forward, the warp of sdca_geom included, with a camera from the field
+        # of view and with a given camera (aot_eager: dynamo's capture and AOT autograd's trace, no C++
+        # toolchain needed); the compiled outputs are the eager ones.
         torch.manual_seed(0)
         net = build_bevnet("bevnet-tiny").eval()
         torch._dynamo.reset()
