@@ -10,6 +10,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import sdca_geom as g
 from sdca_geom.calibration import Calibration
@@ -250,3 +252,23 @@ def test_from_dict_names_the_bad_key(key, value, match):
         d.pop(key)
         with pytest.raises(ValueError, match=key):
             Calibration.from_dict(d)
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    h=st.floats(0.8, 60.0),
+    pitch_deg=st.floats(3.0, 88.0),
+    phi=st.floats(-math.pi, math.pi),
+    shift=st.tuples(st.floats(-500, 500), st.floats(-500, 500)),
+)
+def test_ground_points_exact_over_poses(h, pitch_deg, phi, shift):
+    th = math.radians(pitch_deg)
+    v_hor = max(VC - FV * math.tan(th), -0.5)
+    u = np.array([20.0, 490.0, 260.0, 60.0, 400.0])
+    v = v_hor + (H - 1 - v_hor) * np.array([0.35, 0.4, 0.6, 0.95, 0.9])
+    world = ground_of(u, v, h, th)
+    R = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
+    plan = world @ R.T + np.array(shift)
+    c = g.calibrate_ground_points(torch.tensor(np.stack([u, v], -1)), torch.tensor(plan), FU, FV, UC, VC)
+    assert c.height == pytest.approx(h, rel=1e-6)
+    assert c.pitch == pytest.approx(th, abs=1e-6)
