@@ -27,16 +27,8 @@ from sdca_models.training.trainer import Trainer
 TIME_KEYS = {"time_s", "train_time_s", "epoch_time_s"}
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    from sdca_models.data.synthetic import SynthConfig, generate_dataset
-
-    root = tmp_path_factory.mktemp("tinydata")
-    cfg = SynthConfig(
-        image_size=(64, 96), num_scenes=2, images_per_scene=8, people_range=(1, 12), seed=3, compression=None
-    )
-    generate_dataset(root, cfg, workers=1, progress=False)
-    return root
+# Trains, so oneDNN runs: a native crash fails one test, not the suite (see tests/conftest.py).
+pytestmark = pytest.mark.isolated
 
 
 def tiny_config(data: Path, out: Path, **runtime) -> dict:
