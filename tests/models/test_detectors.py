@@ -85,7 +85,8 @@ class TestDetectPeople:
         w, h = raw[:, 2] - raw[:, 0], raw[:, 3] - raw[:, 1]
         expect = np.stack([raw[:, 0] + w / 4, raw[:, 1] + h / 8, raw[:, 2] - w / 4, raw[:, 3] - h / 8], -1)
         # match by score order (both sorted by score; unclipped windows inside the image)
-        inside = (raw[:, 0] > 0) & (raw[:, 1] > 0) & (raw[:, 2] < image.shape[1]) & (raw[:, 3] < image.shape[0])
+        H, W = image.shape[:2]
+        inside = (raw[:, 0] > 0) & (raw[:, 1] > 0) & (raw[:, 2] < W) & (raw[:, 3] < H)
         np.testing.assert_allclose(tight[inside, :4], expect[inside], atol=1e-3)
 
     def test_a_blank_or_tiny_image_gives_no_boxes(self):
