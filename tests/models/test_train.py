@@ -470,14 +470,28 @@ class TestBudgetsAndErrors:
         assert load_checkpoint(tmp_path / "t" / "last.pt")["progress"]["step"] == 1
 
     def test_cpu_ignores_amp_and_runs_channels_last(self, tiny_data, tmp_path):
+        # Channels-last, except where oneDNN takes its AVX2 path (its channels-last 1x1 weight gradient
+        # corrupts the heap, docs/upstream-issues.md): read from /proc/cpuinfo and oneDNN's ISA cap.
+        import os
+
+        cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+        flags = set(next((ln for ln in cpuinfo.splitlines() if ln.startswith("flags")), "").split())
+        cap = (os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or "").upper()
+        avx512 = {"avx512f", "avx512bw", "avx512vl", "avx512dq"} <= flags
+        avx2_path = "avx2" in flags and cap not in ("AVX", "SSE41") and (cap.startswith("AVX2") or not avx512)
         d = tiny_config(tiny_data, tmp_path / "amp")
         d["runtime"].update(amp="bf16", channels_last=True, max_steps=2)
-        with pytest.warns(UserWarning, match="CPU training stays float32"):
+        with pytest.warns(UserWarning) as caught:
             trainer = Trainer(config_from_dict(d))
-        s = trainer.fit()
+            s = trainer.fit()
+        messages = [str(w.message) for w in caught]
+        assert any("CPU training stays float32" in m for m in messages)
+        assert sum("runtime.channels_last = true ignored" in m for m in messages) == int(avx2_path)
         assert s["status"] == "stopped" and s["step"] == 2
         w = trainer.model.head.encoder.features[0].weight
-        assert w.dtype == torch.float32 and w.is_contiguous(memory_format=torch.channels_last)
+        assert w.dtype == torch.float32
+        assert w.is_contiguous(memory_format=torch.channels_last) != avx2_path
+        assert w.is_contiguous() == avx2_path
         assert load_checkpoint(tmp_path / "amp" / "last.pt")["scaler"] == {}
 
     def test_non_finite_loss_raises(self, tiny_data, tmp_path, monkeypatch):
