@@ -40,9 +40,7 @@ def _cv2() -> Any:
     try:
         import cv2
     except ImportError:
-        raise ImportError(
-            f"the HOG people detector needs OpenCV below version 5: {DETECT_EXTRA}"
-        ) from None
+        raise ImportError(f"the HOG people detector needs OpenCV below version 5: {DETECT_EXTRA}") from None
     if not hasattr(cv2, "HOGDescriptor"):
         raise ImportError(
             f"OpenCV {getattr(cv2, '__version__', '?')} has no HOG people detector (removed in 5.x): "
