@@ -151,8 +151,63 @@ class TestLoadErrors:
         from collections import OrderedDict  # not a forbidden object, but Path (a class) is
 
         torch.save({"format": ck.FORMAT, "obj": OrderedDict(p=Path("x"))}, tmp_path / "f.pt")
-        with pytest.raises(CheckpointError, match=r"weights_only.*Unsupported global.*Path"):
+        with pytest.raises(CheckpointError, match=r"f\.pt: holds pickled code .*asks for pathlib\.\w*Path"):
             load_checkpoint(tmp_path / "f.pt")
+
+    def test_pickled_code_refused_in_one_line(self, tmp_path):
+        marker = tmp_path / "ran"
+
+        class Payload:
+            def __reduce__(self):
+                return (os.system, (f"touch {marker}",))
+
+        d = _ckpt(1.0)
+        d["model"] = Payload()
+        torch.save(d, tmp_path / "evil.pt")
+        with pytest.raises(CheckpointError) as err:
+            load_checkpoint(tmp_path / "evil.pt")
+        msg = str(err.value)
+        assert "\n" not in msg and msg.startswith(f"{tmp_path / 'evil.pt'}: holds pickled code")
+        assert f"asks for {os.system.__module__}.system" in msg and msg.endswith("plain containers")
+        assert "it was not loaded" in msg and "weights_only` set to `False" not in msg
+        assert not marker.exists()
+
+    def test_flipped_bytes_fail_the_crc(self, tmp_path):
+        d = _ckpt(1.0)
+        d["model"]["w"] = torch.arange(1000.0, 1064.0)
+        p = atomic_save(d, tmp_path / "last.pt")
+        raw = bytearray(p.read_bytes())
+        at = raw.find(d["model"]["w"].numpy().tobytes())
+        assert at > 0
+        raw[at + 16 : at + 80] = bytes(b ^ 0xFF for b in raw[at + 16 : at + 80])  # 64 bytes of the weight
+        p.write_bytes(bytes(raw))
+        # torch.load itself reads other numbers without a word: the damage is silent without the CRC check.
+        silent = torch.load(p, weights_only=True)["model"]["w"]
+        assert not torch.equal(silent, d["model"]["w"])
+        with pytest.raises(
+            CheckpointError,
+            match=r"last\.pt: corrupt checkpoint: archive entry '.*/data/0' does not match its CRC",
+        ):
+            load_checkpoint(p)
+
+    @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+    def test_non_finite_weights_refused(self, tmp_path, bad):
+        d = _ckpt(1.0)
+        d["model"]["bn.running_var"] = torch.tensor([1.0, bad, 2.0, bad])
+        p = atomic_save(d, tmp_path / "n.pt")
+        with pytest.raises(CheckpointError) as err:
+            load_checkpoint(p)
+        msg = str(err.value)
+        assert "\n" not in msg and msg.startswith(
+            f"{p}: model entry 'bn.running_var' holds 2 non-finite value"
+        )
+        assert "of 4; not loaded" in msg
+
+    def test_model_not_a_state_dict(self, tmp_path):
+        d = _ckpt(1.0)
+        d["model"] = [1, 2]
+        with pytest.raises(CheckpointError, match=r"m\.pt: 'model' is not a state dict"):
+            load_checkpoint(atomic_save(d, tmp_path / "m.pt"))
 
     def test_not_sdca(self, tmp_path):
         torch.save({"state_dict": {}}, tmp_path / "x.pt")

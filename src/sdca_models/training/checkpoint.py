@@ -3,9 +3,11 @@ r"""Checkpoints that survive crashes, and the random-number-generator states for
 * :func:`atomic_save` writes ``torch.save`` output to a temporary file in the destination folder,
   flushes and ``fsync``\ s it, ``os.replace``\ s it over the destination and ``fsync``\ s the folder: a
   crash at any moment leaves either the previous file or the new one, never a torn file.
-* :func:`load_checkpoint` reads with ``torch.load(weights_only=True)`` (no arbitrary pickles) and turns
-  every failure — a missing file, a truncated or foreign file, a missing key — into a
-  :class:`CheckpointError` naming the file and what is wrong.
+* :func:`load_checkpoint` checks the zip archive's CRCs (``torch.load`` does not: flipped bytes in a
+  weight would load silently), reads with ``torch.load(weights_only=True)`` (no arbitrary pickles),
+  refuses non-finite model weights, and turns every failure — a missing file, a truncated, damaged or
+  foreign file, a file that holds code, a missing key — into a one-line :class:`CheckpointError` naming
+  the file and what is wrong.
 * :func:`rng_state` / :func:`set_rng_state` capture the torch (CPU and CUDA), numpy and Python
   ``random`` generators as tensors and primitive containers only, as ``weights_only`` loading requires.
 
@@ -20,8 +22,10 @@ from __future__ import annotations
 import os
 import pickle
 import random
+import re
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -95,9 +99,10 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     """Read and check a checkpoint written by :func:`atomic_save` with the sdca layout.
 
     Raises:
-        CheckpointError: no such file; not a torch file (truncated, empty, foreign bytes); a file that
-            needs pickled objects ``weights_only`` refuses; not an sdca checkpoint (``format``); a
-            missing key for its ``kind``.
+        CheckpointError: no such file; not a torch file (truncated, empty, foreign bytes); damaged data
+            (an archive entry whose CRC does not match); a file that holds code or other pickled objects
+            ``weights_only`` refuses; not an sdca checkpoint (``format``); a missing key for its
+            ``kind``; a model weight or buffer with NaN or infinite values.
     """
     path = Path(path)
     if not path.is_file():
@@ -109,18 +114,35 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise CheckpointError(
             f"{path}: not a readable torch checkpoint (truncated or corrupt?): no zip archive directory"
         )
+    # torch.load does not check the CRCs: bytes flipped inside a tensor would load as other numbers.
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(
+            f"{path}: not a readable torch checkpoint (truncated or corrupt?): {type(exc).__name__}: "
+            f"{_first_line(exc)}"
+        ) from None
+    if bad is not None:
+        raise CheckpointError(
+            f"{path}: corrupt checkpoint: archive entry {bad!r} does not match its CRC (a damaged copy or "
+            "disk?); not loaded"
+        )
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
-        lines = [ln.strip() for ln in str(exc).splitlines() if "Unsupported global" in ln] or [str(exc)[:200]]
+        # torch's message spans lines and advises weights_only=False, i.e. running the code: name only
+        # what was refused.
+        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        what = f" (it asks for {found.group(1)})" if found else ""
         raise CheckpointError(
-            f"{path}: refused by torch.load(weights_only=True) — it holds objects other than tensors and "
-            f"primitive containers, so it was not written by sdca: {lines[0]}"
+            f"{path}: holds pickled code or objects{what} that torch.load(weights_only=True) refuses, so "
+            "it was not loaded: sdca checkpoints hold only tensors and plain containers"
         ) from None
     except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError) as exc:
         raise CheckpointError(
             f"{path}: not a readable torch checkpoint (truncated or corrupt?): {type(exc).__name__}: "
-            f"{str(exc).splitlines()[0] if str(exc) else ''}"
+            f"{_first_line(exc)}"
         ) from None
     if not isinstance(data, Mapping) or data.get("format") != FORMAT:
         got = data.get("format") if isinstance(data, Mapping) else type(data).__name__
@@ -133,7 +155,24 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     missing = [k for k in _REQUIRED[kind] if k not in data]
     if missing:
         raise CheckpointError(f"{path}: {kind} checkpoint lacks key(s) {missing}")
+    model = data["model"]
+    if not isinstance(model, Mapping) or not all(isinstance(v, torch.Tensor) for v in model.values()):
+        raise CheckpointError(f"{path}: 'model' is not a state dict (a mapping of names to tensors)")
+    for key, value in model.items():
+        if value.is_floating_point() or value.is_complex():
+            finite = torch.isfinite(value)
+            if not bool(finite.all()):
+                n = int((~finite).sum())
+                raise CheckpointError(
+                    f"{path}: model entry {key!r} holds {n} non-finite value(s) (NaN or inf) of "
+                    f"{value.numel()}; not loaded (a diverged run or damaged data)"
+                )
     return dict(data)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else ""
 
 
 def average_weights(paths: Sequence[str | os.PathLike]) -> dict[str, Any]:
