@@ -7,6 +7,10 @@ from __future__ import annotations
 import json
 import os
 import random
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +90,20 @@ def _ckpt(value: float) -> dict:
     }
 
 
+# A save killed (SIGKILL: no cleanup can run) after its temporary file is written, before the rename.
+_KILLED_SAVE = """
+import os, signal, sys, torch
+from sdca_models.training import checkpoint as ck
+real = torch.save
+def dying(obj, fh, *a, **k):
+    real(obj, fh, *a, **k)
+    fh.flush()
+    os.kill(os.getpid(), signal.SIGKILL)
+torch.save = dying
+ck.atomic_save({"model": torch.ones(3)}, sys.argv[1])
+"""
+
+
 class TestAtomicSave:
     def test_round_trip(self, tmp_path):
         p = atomic_save(_ckpt(1.5), tmp_path / "a.pt")
@@ -124,6 +142,42 @@ class TestAtomicSave:
             atomic_save(_ckpt(2.0), path)
         monkeypatch.undo()
         assert torch.equal(load_checkpoint(path)["model"]["w"], torch.full((3,), 1.0))
+
+    @pytest.mark.slow
+    def test_hard_kill_leftover_is_removed_by_the_next_save(self, tmp_path):
+        path = tmp_path / "last.pt"
+        atomic_save(_ckpt(1.0), path)
+        killed = subprocess.run([sys.executable, "-c", _KILLED_SAVE, str(path)], capture_output=True)
+        assert killed.returncode == -signal.SIGKILL, killed.stderr
+        leftovers = [n for n in os.listdir(tmp_path) if n != "last.pt"]
+        assert len(leftovers) == 1 and leftovers[0].startswith(".last.pt.") and leftovers[0].endswith(".tmp")
+        assert torch.equal(load_checkpoint(path)["model"]["w"], torch.full((3,), 1.0))
+        atomic_save(_ckpt(2.0), path)
+        assert sorted(os.listdir(tmp_path)) == ["last.pt"]
+        assert torch.equal(load_checkpoint(path)["model"]["w"], torch.full((3,), 2.0))
+
+    def test_which_temp_files_are_stale(self, tmp_path, monkeypatch):
+        done = subprocess.Popen(["true"])
+        done.wait()  # a process id that no longer runs
+        pid, token = os.getpid(), ck._TOKEN
+        names = {
+            ".last.pt.k2j4_x9q.tmp": False,  # older versions: no writer id
+            f".last.pt.{done.pid}-0123abcd.a1b2c3d4.tmp": False,  # its writer is gone
+            f".last.pt.{pid}-{'f' * 8 if token != 'f' * 8 else 'e' * 8}.a1b2c3d4.tmp": False,  # pid reused
+            f".last.pt.{pid}-{token}.a1b2c3d4.tmp": True,  # a save in progress in this process
+            f".last.pt.{os.getppid()}-0123abcd.a1b2c3d4.tmp": True,  # a save in progress elsewhere
+            f".best.pt.{done.pid}-0123abcd.a1b2c3d4.tmp": True,  # another file's
+            ".last.pt.notes.txt": True,  # not a temporary file
+            f".last.pt.x.{done.pid}-0123abcd.a1b2c3d4.tmp": True,  # last.pt.x's, not last.pt's
+        }
+        for name in names:
+            (tmp_path / name).write_bytes(b"partial")
+        old = tmp_path / f".last.pt.{os.getppid()}-4567abcd.a1b2c3d4.tmp"  # live writer, but 2 days old
+        old.write_bytes(b"partial")
+        os.utime(old, (time.time() - 2 * 86400,) * 2)
+        atomic_save(_ckpt(1.0), tmp_path / "last.pt")
+        kept = {n for n, keep in names.items() if keep} | {"last.pt"}
+        assert set(os.listdir(tmp_path)) == kept
 
 
 class TestLoadErrors:

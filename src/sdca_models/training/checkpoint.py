@@ -3,6 +3,7 @@ r"""Checkpoints that survive crashes, and the random-number-generator states for
 * :func:`atomic_save` writes ``torch.save`` output to a temporary file in the destination folder,
   flushes and ``fsync``\ s it, ``os.replace``\ s it over the destination and ``fsync``\ s the folder: a
   crash at any moment leaves either the previous file or the new one, never a torn file.
+  A hard kill leaves its temporary file behind; the next save of the same file removes such leftovers.
 * :func:`load_checkpoint` checks the zip archive's CRCs (``torch.load`` does not: flipped bytes in a
   weight would load silently), reads with ``torch.load(weights_only=True)`` (no arbitrary pickles),
   refuses non-finite model weights, and turns every failure — a missing file, a truncated, damaged or
@@ -24,6 +25,8 @@ import pickle
 import random
 import re
 import tempfile
+import time
+import uuid
 import zipfile
 import zlib
 from collections.abc import Mapping, Sequence
@@ -68,17 +71,77 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+# Temporary files are named ``.<name>.<pid>-<token>.<random>.tmp``: the writer's process id and a token
+# drawn once per process tell a leftover of a killed writer from the file of a save still in progress.
+_TOKEN = uuid.uuid4().hex[:8]
+_STALE_AFTER_S = 24 * 3600.0
+
+
+def _pid_alive(pid: int) -> bool:
+    if os.name != "posix":  # os.kill(pid, 0) would send CTRL_C_EVENT on Windows: rely on age there
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # e.g. PermissionError: it exists, as another user
+        return True
+    return True
+
+
+def _remove_stale_temp_files(path: Path) -> list[Path]:
+    """Remove the temporary files that killed saves of ``path`` left in its folder; returns them.
+
+    A temporary file of ``path`` is stale when its writer's process is gone, when its process id is this
+    process's but the token is not (a previous process whose id was reused, as in a restarted
+    container), when it carries no writer id (older versions), or when it is older than a day. A save
+    still running in another live process, or in this one, keeps its file.
+    """
+    prefix, removed = f".{path.name}.", []
+    # mkstemp's random part is 8 characters of [a-z0-9_]; older versions wrote no "<pid>-<token>."
+    pattern = re.compile(rf"{re.escape(prefix)}(?:(\d+)-([0-9a-f]{{8}})\.)?[a-z0-9_]{{8}}\.tmp")
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return removed
+    now = time.time()
+    for entry in entries:
+        m = pattern.fullmatch(entry.name)
+        if m is None or not entry.is_file(follow_symlinks=False):
+            continue
+        pid, token = (int(m.group(1)), m.group(2)) if m.group(1) else (None, None)
+        try:
+            old = now - entry.stat(follow_symlinks=False).st_mtime > _STALE_AFTER_S
+        except OSError:
+            continue
+        if pid is None or old:
+            stale = True
+        elif pid == os.getpid():
+            stale = token != _TOKEN
+        else:
+            stale = not _pid_alive(pid)
+        if stale:
+            try:
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+            except OSError:
+                pass
+    return removed
+
+
 def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
     """``torch.save(obj)`` to ``path`` atomically: temp file + flush + fsync + ``os.replace``.
 
     The temporary file lives in the destination folder (``os.replace`` is atomic only within one file
     system) and is removed when writing fails, so an interrupted save leaves the previous ``path``
-    untouched and no stray file behind (except after a hard kill, which leaves a ``.*.tmp`` file that
-    the next save of the same name ignores).
+    untouched and no stray file behind. A hard kill (``SIGKILL``, power loss) cannot clean up: its
+    ``.<name>.*.tmp`` file is removed by the next save of the same ``path`` (see
+    ``_remove_stale_temp_files``), so leftovers never accumulate.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    _remove_stale_temp_files(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}-{_TOKEN}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
             torch.save(obj, fh)
