@@ -220,6 +220,167 @@ class TestPlan:
 
 
 # --------------------------------------------------------------------------------------------------
+# The recipe's choices where the paper is silent (issue 15): weight decay, the authors' unfreeze schedule
+# as fractions, the learning-rate restart, the single plane of "no group transform"
+# --------------------------------------------------------------------------------------------------
+
+
+def _authors_stage(epochs: int) -> dict:
+    return {
+        "name": "bev",
+        "epochs": epochs,
+        "train": ["bev"],
+        "teacher_forcing_until": 0.025,
+        "unfreeze": [["head", "feet"], ["pose_decoder"], ["pose_encoder"]],
+        "unfreeze_at": [0.25, 0.5, 0.75],
+        "restart_lr": True,
+    }
+
+
+def _expected_authors_plan(bounds: tuple[int, int, int, int], epochs: int) -> list[tuple]:
+    """(trainable, teacher forcing) per epoch of the stage, from the phase boundaries written by hand."""
+    gt_end, hf, dec, enc = bounds
+    plan = []
+    for e in range(epochs):
+        if e < hf:
+            trainable = ("bev",)
+        elif e < dec:
+            trainable = ("head", "feet", "bev")
+        elif e < enc:
+            trainable = ("head", "feet", "pose_decoder", "bev")
+        else:
+            trainable = ("head", "feet", "pose", "bev")
+        plan.append((trainable, e < gt_end))
+    return plan
+
+
+class TestRecipe:
+    @pytest.mark.parametrize(
+        ("epochs", "bounds"),
+        [
+            (200, (5, 50, 100, 150)),  # the authors' run: routines end at epochs 5, 50, 100, 150 of 200
+            (43, (2, 11, 22, 33)),  # 0.025·43 = 1.075, 0.25·43 = 10.75, 21.5, 32.25, rounded up
+            (4, (1, 1, 2, 3)),  # 0.1, 1, 2, 3
+        ],
+    )
+    def test_authors_schedule_follows_the_fractions(self, epochs, bounds):
+        pre = {"name": "pretrain", "epochs": 3, "train": ["head", "feet", "pose"], "loss": {"bev": 0.0}}
+        cfg = config_from_dict({"stages": [pre, _authors_stage(epochs)]})
+        got = [
+            (plan_epoch(cfg, 3 + e).trainable, plan_epoch(cfg, 3 + e).teacher_forcing) for e in range(epochs)
+        ]
+        assert got == _expected_authors_plan(bounds, epochs)
+        # The schedule restarts at the BEV stage's first epoch.
+        assert [plan_epoch(cfg, e).lr_epoch for e in (0, 2, 3, 4)] == [0, 2, 0, 1]
+        assert not plan_epoch(cfg, 0).teacher_forcing
+
+    def test_authors_config_file(self):
+        cfg = load_config(REPO / "configs" / "bevnet-small-authors.toml")
+        small = load_config(REPO / "configs" / "bevnet-small.toml")
+        assert cfg.optim.weight_decay == 1e-5 and small.optim.weight_decay == 0.01
+        assert [(s.name, s.epochs) for s in cfg.stages] == [("pretrain", 10), ("bev", 43)]
+        assert cfg.total_epochs == small.total_epochs  # the same number of epochs as ours
+        bev = cfg.stages[1]
+        assert bev.unfreeze_at == [0.25, 0.5, 0.75]
+        assert (bev.teacher_forcing_until, bev.restart_lr) == (0.025, True)
+        assert plan_epoch(cfg, 10).lr_epoch == 0 and plan_epoch(cfg, 10).teacher_forcing
+
+    def test_no_group_plane_heights(self):
+        for name, height in (("no-group-1.5675m", 1.5675), ("no-group-1.75m", 1.75)):
+            cfg = load_config(REPO / "configs" / "ablations" / f"{name}.toml")
+            model = build_model(cfg)
+            assert tuple(model.head_planes) == (height,)
+
+    @pytest.mark.parametrize(
+        ("override", "match"),
+        [
+            ("stages.2.unfreeze_at=[0.5]", "one fraction per unfreeze group"),
+            ("stages.2.unfreeze_at=[0.1, 0.2, 1.0]", r"in \[0, 1\)"),
+            ("stages.2.unfreeze_at=[0.5, 0.2, 0.7]", "non-decreasing"),
+            ("stages.2.teacher_forcing_until=1.5", "fraction in"),
+            ('stages.2.unfreeze=[["pose_middle"], ["feet"], ["head"]]', "unknown branch 'pose_middle'"),
+        ],
+    )
+    def test_bad_recipe_keys_name_the_field(self, override, match):
+        with pytest.raises(ConfigError, match=match):
+            load_config(None, [override])
+        with pytest.raises(ConfigError, match=r"stages\.1\.teacher_forcing_until"):
+            load_config(None, ["stages.1.teacher_forcing=true", "stages.1.teacher_forcing_until=0.5"])
+
+    def test_model_parts_split_the_pose_branch(self):
+        from sdca_models.training.trainer import model_parts
+
+        model = build_model(load_config(None, ["model.preset=bevnet-tiny"]))
+        parts = model_parts(model)
+        assert sorted(parts) == ["bev", "feet", "head", "pose_decoder", "pose_encoder"]
+        ids = [id(p) for m in parts.values() for p in m.parameters()]
+        assert len(ids) == len(set(ids)) and set(ids) == {id(p) for p in model.parameters()}
+        assert parts["pose_encoder"] is model.pose.backbone and parts["pose_decoder"] is model.pose.head
+
+    def test_optimiser_gets_the_weight_decay(self, tiny_data, tmp_path):
+        for wd in (1e-5, 0.01):
+            d = tiny_config(tiny_data, tmp_path / f"wd{wd}")
+            d["optim"] = {"weight_decay": wd}
+            trainer = Trainer(config_from_dict(d))
+            trainer._setup()
+            assert [g["weight_decay"] for g in trainer.optimizer.param_groups] == [wd]
+
+    @pytest.mark.slow
+    @pytest.mark.parametrize("restart", [True, False])
+    def test_learning_rate_restarts_at_the_bev_stage(self, tiny_data, tmp_path, restart):
+        d = tiny_config(tiny_data, tmp_path / "lr")
+        d["optim"] = {"lr": 1e-3, "gamma": 0.5}
+        d["stages"] = [d["stages"][0], {"name": "bev", "epochs": 2, "train": ["bev"], "restart_lr": restart}]
+        d["data"]["val_max_images"] = 2
+        d["log"]["plot"] = False
+        trainer = Trainer(config_from_dict(d))
+        seen = []
+        step = trainer._step
+
+        def spy(net, batch, plan):
+            seen.append((plan.epoch, trainer.optimizer.param_groups[0]["lr"]))
+            return step(net, batch, plan)
+
+        trainer._step = spy
+        trainer.fit()
+        lrs = {e: lr for e, lr in seen}
+        assert len({lr for e, lr in seen if e == 1}) == 1
+        assert lrs == ({0: 1e-3, 1: 1e-3, 2: 5e-4} if restart else {0: 1e-3, 1: 5e-4, 2: 2.5e-4})
+
+    @pytest.mark.slow
+    def test_trainer_follows_the_authors_schedule(self, tiny_data, tmp_path):
+        d = tiny_config(tiny_data, tmp_path / "authors")
+        d["stages"] = [_authors_stage(4)]
+        d["stages"][0]["teacher_forcing_until"] = 0.25
+        d["data"]["val_max_images"] = 2
+        d["log"]["plot"] = False
+        trainer = Trainer(config_from_dict(d))
+        seen: dict[int, tuple] = {}
+        forward = trainer._forward
+
+        def spy(net, batch, teacher):
+            m = trainer.model
+            grads = tuple(
+                all(p.requires_grad for p in mod.parameters())
+                for mod in (m.head, m.feet, m.pose.head, m.pose.backbone, m.bev_decoder)
+            )
+            if m.training:  # a training step, not validation
+                seen.setdefault(trainer.state["epoch"], (teacher, grads, m.pose.backbone.training))
+            return forward(net, batch, teacher)
+
+        trainer._forward = spy
+        trainer.fit()
+        # (teacher forcing, requires_grad of head, feet, pose decoder, pose encoder, BEV decoder, pose
+        # encoder in training mode), epoch by epoch: the plan of (4, (1, 1, 2, 3)) above, by hand.
+        assert seen == {
+            0: (True, (False, False, False, False, True), False),
+            1: (False, (True, True, False, False, True), False),
+            2: (False, (True, True, True, False, True), False),
+            3: (False, (True, True, True, True, True), True),
+        }
+
+
+# --------------------------------------------------------------------------------------------------
 # A tiny staged run
 # --------------------------------------------------------------------------------------------------
 

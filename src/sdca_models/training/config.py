@@ -52,6 +52,8 @@ else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 __all__ = [
+    "POSE_PARTS",
+    "TRAIN_UNITS",
     "VAL_KEYS",
     "CheckpointConfig",
     "ConfigError",
@@ -90,6 +92,12 @@ VAL_SDCA_KEYS: tuple[str, ...] = (
 )
 #: Keys of the validation record (``val/KEY`` in the log) that ``checkpoint.best_metric`` may name.
 VAL_KEYS: tuple[str, ...] = LOSS_TERMS + VAL_POSE_KEYS + VAL_SDCA_KEYS
+#: The pose branch's two parts, which a stage may train or unfreeze apart (the authors' recipe unfreezes
+#: the pose decoder before the pose encoder): ``pose_encoder`` is its ResNet, ``pose_decoder`` its FC layers;
+#: ``pose`` is both.
+POSE_PARTS: tuple[str, ...] = ("pose_encoder", "pose_decoder")
+#: The names ``stages.N.train`` and ``stages.N.unfreeze`` take, in the order a plan lists them.
+TRAIN_UNITS: tuple[str, ...] = ("head", "feet", "pose", *POSE_PARTS, "bev")
 
 
 class ConfigError(ValueError):
@@ -155,7 +163,9 @@ class OptimConfig:
         lr: initial learning rate.
         gamma: the learning rate of epoch ``e`` is ``lr · gamma^(e − e0)``, ``e0`` the start of the
             schedule (0, or the first epoch of the last stage with ``restart_lr``).
-        weight_decay, betas, eps: AdamW's.
+        weight_decay: AdamW's decoupled weight decay. The paper is silent; 0.01 is torch's AdamW default
+            and this project's choice, the authors' code uses 1e-5 (``docs/training.md``, "The recipe").
+        betas, eps: AdamW's.
         grad_clip: clip the global gradient norm to this value (0 = no clipping).
     """
 
@@ -177,9 +187,18 @@ class StageConfig:
         train: branches trained from the stage's first epoch (``head``, ``feet``, ``pose``, ``bev``);
             the others are frozen (``requires_grad=False`` and BatchNorm in eval mode).
         unfreeze: groups of branches unfrozen step by step: group ``i`` joins at the start of epoch
-            ``(i + 1) · unfreeze_every`` of the stage.
+            ``(i + 1) · unfreeze_every`` of the stage, or at ``unfreeze_at[i]`` when that is given. Besides
+            :data:`~sdca_models.network.bevnet.BRANCHES`, ``train`` and ``unfreeze`` take the two parts
+            of the pose branch, ``pose_encoder`` (its ResNet) and ``pose_decoder`` (its FC layers)
+            (:data:`TRAIN_UNITS`).
         unfreeze_every: epochs between two unfreezing steps.
-        teacher_forcing: warp with the ground-truth pose instead of the predicted one.
+        unfreeze_at: fractions of the stage, one per ``unfreeze`` group, non-decreasing, in ``[0, 1)``:
+            group ``i`` joins at the first epoch ``e`` of the stage with ``e >= unfreeze_at[i] · epochs``
+            (the authors' recipe; ``[]`` = ``unfreeze_every``).
+        teacher_forcing: warp with the ground-truth pose instead of the predicted one (the whole stage).
+        teacher_forcing_until: warp with the ground-truth pose during the first fraction of the stage (the
+            epochs ``e < teacher_forcing_until · epochs``), the predicted one after (0 = never; not with
+            ``teacher_forcing``).
         restart_lr: restart the learning-rate schedule at this stage's first epoch.
         loss: :class:`~sdca_models.network.losses.LossWeights` fields replaced for this stage (e.g.
             ``{bev = 0.0}`` while the BEV branch is not trained; a zero BEV weight also stops gradients
@@ -193,7 +212,9 @@ class StageConfig:
     train: list[str] = field(default_factory=lambda: list(BRANCHES))
     unfreeze: list[list[str]] = field(default_factory=list)
     unfreeze_every: int = 1
+    unfreeze_at: list[float] = field(default_factory=list)
     teacher_forcing: bool = False
+    teacher_forcing_until: float = 0.0
     restart_lr: bool = False
     loss: dict = field(default_factory=dict)
     track_best: bool | None = None
@@ -440,8 +461,25 @@ def _check(cfg: TrainConfig) -> None:
         if s.unfreeze_every < 1:
             bad(f"{p}.unfreeze_every", f"expected >= 1, got {s.unfreeze_every}")
         for name in [*s.train, *(n for g in s.unfreeze for n in g)]:
-            if name not in BRANCHES:
-                bad(p, f"unknown branch {name!r}; expected names from {BRANCHES}")
+            if name not in TRAIN_UNITS:
+                bad(p, f"unknown branch {name!r}; expected names from {TRAIN_UNITS}")
+        if s.unfreeze_at:
+            if len(s.unfreeze_at) != len(s.unfreeze):
+                bad(
+                    f"{p}.unfreeze_at",
+                    f"expected one fraction per unfreeze group ({len(s.unfreeze)}), got {len(s.unfreeze_at)}",
+                )
+            if not all(0.0 <= f < 1.0 for f in s.unfreeze_at):
+                bad(f"{p}.unfreeze_at", f"expected fractions of the stage in [0, 1), got {s.unfreeze_at}")
+            if any(b < a for a, b in zip(s.unfreeze_at, s.unfreeze_at[1:], strict=False)):
+                bad(f"{p}.unfreeze_at", f"expected non-decreasing fractions, got {s.unfreeze_at}")
+        if not 0.0 <= s.teacher_forcing_until <= 1.0:
+            bad(f"{p}.teacher_forcing_until", f"expected a fraction in [0, 1], got {s.teacher_forcing_until}")
+        if s.teacher_forcing and s.teacher_forcing_until:
+            bad(
+                f"{p}.teacher_forcing_until",
+                "teacher_forcing = true already forces the whole stage; set one of the two",
+            )
         if not s.train and not s.unfreeze:
             bad(f"{p}.train", "a stage must train at least one branch")
         unknown = sorted(set(s.loss) - loss_fields)

@@ -72,9 +72,9 @@ from sdca_models.training.config import (
 from sdca_models.training.datasets import build_datasets, ensure_data
 from sdca_models.training.runlog import RunLog
 from sdca_models.training.runtime import use_channels_last
-from sdca_models.training.stages import EpochPlan, plan_epoch
+from sdca_models.training.stages import EpochPlan, plan_epoch, trainable_parts
 
-__all__ = ["Trainer", "build_model", "run_files", "seed_everything", "train"]
+__all__ = ["Trainer", "build_model", "model_parts", "run_files", "seed_everything", "train"]
 
 
 #: Settings a resumed run may change without changing what it computes (budgets, display).
@@ -117,6 +117,20 @@ def build_model(cfg: TrainConfig) -> BEVNet:
             if getattr(m, k) and getattr(m, k) in str(exc)
         ]
         raise ConfigError(f"{' / '.join(named) or 'model weights'}: {exc}") from None
+
+
+def model_parts(model: BEVNet) -> dict[str, nn.Module]:
+    """The modules a stage freezes and unfreezes: ``model.branches()`` with the pose branch split into
+    ``pose_encoder`` (its ResNet) and ``pose_decoder`` (its FC layers); together they hold every parameter
+    exactly once. Parts an ablation removed are absent."""
+    parts: dict[str, nn.Module] = {}
+    for name, module in model.branches().items():
+        if name == "pose":
+            parts["pose_encoder"] = module.backbone
+            parts["pose_decoder"] = module.head
+        else:
+            parts[name] = module
+    return parts
 
 
 def run_files(out_dir: str | os.PathLike) -> list[Path]:
@@ -360,15 +374,16 @@ class Trainer:
 
     # -- one step ----------------------------------------------------------------------------------
     def _set_trainable(self, plan: EpochPlan) -> None:
-        names = set(plan.trainable)
-        for n, module in self.model.branches().items():
+        names = trainable_parts(plan.trainable)
+        for n, module in model_parts(self.model).items():
             for p in module.parameters():
                 p.requires_grad_(n in names)
 
     def _train_mode(self, plan: EpochPlan) -> None:
         self.model.train()
-        for n, module in self.model.branches().items():
-            if n not in plan.trainable:
+        names = trainable_parts(plan.trainable)
+        for n, module in model_parts(self.model).items():
+            if n not in names:
                 module.eval()
 
     def _wrap(self) -> nn.Module:
@@ -396,7 +411,7 @@ class Trainer:
         return {k: v.to(self.dtype) for k, v in out.items()}
 
     def _step(self, net: nn.Module, batch: Mapping[str, Tensor], plan: EpochPlan) -> dict[str, float]:
-        out = self._forward(net, batch, plan.stage.teacher_forcing)
+        out = self._forward(net, batch, plan.teacher_forcing)
         if plan.weights.bev == 0:
             # No gradient through the (frozen, untrained) BEV branch into the encoders and the pose.
             out["bev_map"] = out["bev_map"].detach()
