@@ -153,7 +153,7 @@ class TestManyPairs:
             assert p["distance_m"] == pytest.approx(np.linalg.norm(world[p["i"]] - world[p["j"]]))
         # every pair is in the CSV
         rows = A.pairs_csv([rep]).splitlines()
-        assert rows[0] == "image,i,j,distance_m" and len(rows) == 1 + 106_491
+        assert rows[0] == "image,i,j,distance_m,distance_sd_m,p_closer" and len(rows) == 1 + 106_491
 
     def test_small_reports_list_every_pair(self):
         cam = _camera()

@@ -53,6 +53,7 @@ __all__ = [
     "analyze_bev_maps",
     "analyze_world_points",
     "closest_pairs",
+    "exact_local_risk",
     "pairs_csv",
     "people_csv",
     "save_analysis_picture",
@@ -309,12 +310,17 @@ def analyze_world_points(
     sigma: float = 5.0,
     safe_distance: float = 1.5,
     risk_threshold: float = 1.8,
+    keep_outside: bool = False,
 ) -> tuple[list[ImageReport], Tensor]:
     """Reports from known feet positions on the ground (annotations or a detector's output), in metres.
 
-    People whose BEV position falls outside the map are left out (the map is the analysed region). The
-    BEV map is rendered as the data set's ground truth is (σ-pixel Gaussians at the BEV positions,
-    :func:`sdca_geom.render_heatmap`), so risk maps match the evaluation protocol's.
+    The BEV map is rendered as the data set's ground truth is (σ-pixel Gaussians at the BEV positions,
+    :func:`sdca_geom.render_heatmap`), so risk maps match the evaluation protocol's. People whose BEV
+    position falls outside the map are left out (the map is the analysed region, as in the protocol),
+    unless ``keep_outside``: then every person is reported (in the given order, so ``id`` is the index
+    into ``world_points[b]``), with their exact pairs and neighbours; the map, its global risk and risk
+    mask hold the people inside it, and the local risk of a person outside the map is the same quantity
+    computed without the map (:func:`exact_local_risk`).
 
     Returns:
         ``(reports, bev_maps)`` with ``bev_maps`` ``(B, 1, H_B, W_B)`` float64.
@@ -337,11 +343,53 @@ def analyze_world_points(
             & (bev[:, 1] >= -0.5)
             & (bev[:, 1] < bev_size[0] - 0.5)
         )
-        world, bev = world[keep], bev[keep]
-        bev_map = g.render_heatmap(bev[None], bev_size, sigma=sigma)
+        inside = bev[keep]
+        if not keep_outside:
+            world, bev = world[keep], inside
+        bev_map = g.render_heatmap(inside[None], bev_size, sigma=sigma)
         maps.append(bev_map)
-        reports.append(_report(names[b], cam, bev_size, bev, world, bev_map, safe_distance, risk_threshold))
+        rep = _report(names[b], cam, bev_size, bev, world, bev_map, safe_distance, risk_threshold)
+        if keep_outside and not bool(keep.all()):
+            s = rep.metres_per_bev_px
+            out = torch.nonzero(~keep)[:, 0]
+            exact = exact_local_risk(world, out, sigma * s, safe_distance)
+            for k, r in zip(out.tolist(), exact.tolist(), strict=True):
+                rep.people[k].risk = float(r)
+            risks = torch.tensor([p.risk for p in rep.people], dtype=torch.float64)
+            rep.compliance = {f"risk<{k}": float((risks < k).double().mean()) for k in COMPLIANCE_RULES}
+        reports.append(rep)
     return reports, torch.cat(maps)
+
+
+def exact_local_risk(world: Tensor, index: Tensor, sigma_m: float, safe_distance: float = 1.5) -> Tensor:
+    r"""The local risk of people ``index`` without a map: each person's Gaussian mass within ``d0``.
+
+    The map's local risk (paper §3.4) is the BEV heatmap's mass within ``d0`` of a person: every person
+    ``q`` contributes the mass of an isotropic Gaussian of sd ``σ`` (metres) centred on ``x_q`` that lies
+    in the disc of radius ``d0`` around ``x_p``, :math:`P(\|x_q + \sigma Z - x_p\| < d_0)` with ``Z``
+    standard normal in 2-D, i.e. the noncentral χ² (2 degrees of freedom) distribution function at
+    ``(d0/σ)²`` with non-centrality ``(‖x_q − x_p‖/σ)²``. The person themself contributes
+    ``1 − exp(−d0²/2σ²)`` (≈ 1). It equals the map's reading up to the map's pixel grid and the kernel's
+    truncation at ``3σ`` (docs/application.md).
+
+    Args:
+        world: ``(N, 2)`` ground positions of everyone, metres.
+        index: ``(K,)`` the people whose risk is wanted.
+        sigma_m: the Gaussian's sd in metres (σ BEV pixels × metres per BEV pixel).
+        safe_distance: ``d0`` in metres.
+
+    Returns:
+        ``(K,)`` float64.
+    """
+    from scipy.stats import ncx2
+
+    w = torch.as_tensor(world, dtype=torch.float64).reshape(-1, 2).numpy()
+    idx = torch.as_tensor(index, dtype=torch.long).reshape(-1).numpy()
+    if len(idx) == 0:
+        return torch.zeros(0, dtype=torch.float64)
+    d2 = ((w[idx][:, None, :] - w[None, :, :]) ** 2).sum(-1) / sigma_m**2
+    mass = ncx2.cdf((safe_distance / sigma_m) ** 2, 2, d2)
+    return torch.from_numpy(np.asarray(mass, dtype=np.float64).sum(1))
 
 
 def summarize(reports: Iterable[ImageReport], top_k: int = 5, bins: Sequence[float] | None = None) -> Summary:
@@ -375,30 +423,69 @@ def summarize(reports: Iterable[ImageReport], top_k: int = 5, bins: Sequence[flo
     )
 
 
-def people_csv(reports: Iterable[ImageReport]) -> str:
-    """One row per person: image, id, metres, BEV and image pixels, risk, neighbours closer than d0."""
+def people_csv(reports: Iterable[ImageReport], source_lines: Sequence[Sequence[int]] | None = None) -> str:
+    """One row per person: image, id, metres, BEV and image pixels, risk, neighbours closer than d0.
+
+    Args:
+        source_lines: per report, the line of each person (in ``people`` order) in the file they were read
+            from (``sdca analyze --points``): adds a last column ``source_line``.
+    """
+    reports = list(reports)
+    if source_lines is not None and len(source_lines) != len(reports):
+        raise ValueError(
+            f"source_lines: expected one list per report ({len(reports)}), got {len(source_lines)}"
+        )
     buf = io.StringIO()
     fields = ["image", *Person.__dataclass_fields__.keys()]
+    if source_lines is not None:
+        fields.append("source_line")
     w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     w.writeheader()
-    for r in reports:
-        for p in r.people:
-            w.writerow(
-                {
-                    "image": r.image,
-                    **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(p).items()},
-                }
-            )
+    for k, r in enumerate(reports):
+        if source_lines is not None and len(source_lines[k]) != len(r.people):
+            raise ValueError(f"source_lines[{k}]: expected {len(r.people)} lines, got {len(source_lines[k])}")
+        for n, p in enumerate(r.people):
+            row = {
+                "image": r.image,
+                **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(p).items()},
+            }
+            if source_lines is not None:
+                row["source_line"] = int(source_lines[k][n])
+            w.writerow(row)
     return buf.getvalue()
 
 
-def pairs_csv(reports: Iterable[ImageReport]) -> str:
-    """Every violating pair of every image, one row each: image, ``i``, ``j`` (person ids), distance in m."""
+def pairs_csv(reports: Iterable[ImageReport], uncertainty: Sequence | None = None) -> str:
+    """Every violating pair of every image, one row each: ``image,i,j,distance_m,distance_sd_m,p_closer``.
+
+    ``i``, ``j`` are the people's ids (their rows within the image in ``people.csv``), ``distance_m`` their
+    ground distance, ``distance_sd_m`` its sd under the camera pose's uncertainty and ``p_closer`` the
+    probability that the true distance is below the safe distance (:mod:`sdca_models.app.pairs`).
+
+    Args:
+        reports: the image reports.
+        uncertainty: one :class:`sdca_models.app.pairs.PairUncertainty` per report; None for a pose known
+            exactly (every sd 0, ``p_closer`` 1 below the safe distance). A report's ``PairUncertainty``
+            with ``sd`` None (a pose predicted by a model) leaves both columns empty.
+    """
+    from sdca_models.app.pairs import KNOWN_POSE, pair_uncertainty
+
+    reports = list(reports)
+    if uncertainty is None:
+        uncertainty = [pair_uncertainty(r, None, KNOWN_POSE) for r in reports]
+    if len(uncertainty) != len(reports):
+        raise ValueError(f"uncertainty: expected one per report ({len(reports)}), got {len(uncertainty)}")
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["image", "i", "j", "distance_m"])
-    for r in reports:
-        w.writerows((r.image, i, j, round(d, 4)) for i, j, d in r.violating_pairs)
+    w.writerow(["image", "i", "j", "distance_m", "distance_sd_m", "p_closer"])
+    for r, u in zip(reports, uncertainty, strict=True):
+        if u.sd is None:
+            w.writerows((r.image, i, j, round(d, 4), "", "") for i, j, d in r.violating_pairs)
+        else:
+            w.writerows(
+                (r.image, i, j, round(d, 4), round(float(sd), 4), round(float(p), 4))
+                for (i, j, d), sd, p in zip(r.violating_pairs, u.sd, u.p_closer, strict=True)
+            )
     return buf.getvalue()
 
 
