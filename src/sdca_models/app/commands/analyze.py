@@ -52,9 +52,10 @@ def _to_unit_range(img, path):
     )
 
 
-def _load_image(path, size):
+def _load_image(path, size=None, with_native_size=False):
     """``path`` as ``(H, W, 3)`` uint8 RGB of ``size``: rescaled by its dtype's range
-    (:func:`_to_unit_range`), grey replicated, alpha composited over white, resized bilinearly."""
+    (:func:`_to_unit_range`), grey replicated, alpha composited over white, resized bilinearly (not
+    resized when ``size`` is None). With ``with_native_size``: ``(image, (H0, W0))``, the file's own size."""
     import numpy as np
     from PIL import Image
     from skimage import io, transform
@@ -77,50 +78,192 @@ def _load_image(path, size):
         raise UsageError(
             f"{path}: expected a grey, RGB or RGBA image, got an array of shape {tuple(np.shape(raw))}"
         )
-    if tuple(img.shape[:2]) != tuple(size):
+    native = (int(img.shape[0]), int(img.shape[1]))
+    if size is not None and tuple(img.shape[:2]) != tuple(size):
         img = transform.resize(img, size, order=1, anti_aliasing=True, preserve_range=True)
-    return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+    out = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+    return (out, native) if with_native_size else out
 
 
 def _check_args(args: argparse.Namespace) -> None:
-    """Every user mistake named before a model is loaded or a file written."""
+    """Every user mistake in the arguments named before a file is read, a model loaded or a file written."""
     from pathlib import Path
 
+    points = args.points is not None
     if (args.height is None) != (args.pitch is None):
         raise UsageError("give both --height and --pitch, or neither (then the model predicts them)")
-    if args.height is not None:
+    given = args.height is not None
+    sources = [
+        flag
+        for flag, on in (
+            ("--height/--pitch", given),
+            ("--calibration", args.calibration is not None),
+            ("--self-calibrate", args.self_calibrate),
+        )
+        if on
+    ]
+    if len(sources) > 1:
+        raise UsageError(f"{' and '.join(sources)}: give one source of the camera pose, not several")
+    if given:
         check_number(
             "--height", args.height, "the camera height in metres", low=0.0, high=1000.0, low_open=True
         )
         check_number("--pitch", args.pitch, "the camera pitch below the horizon in degrees", low=0.1, high=90)
-    from sdca_models.network.bevnet import STRIDE
-
-    H, W = args.size
-    if H < 4 * STRIDE or W < 4 * STRIDE or H % STRIDE or W % STRIDE:
-        raise UsageError(f"--size: expected H W as multiples of {STRIDE}, at least {4 * STRIDE}, got {H} {W}")
-    for name, deg in zip(("horizontal", "vertical"), args.fov, strict=True):
-        check_number(
-            "--fov",
-            deg,
-            f"the {name} field of view in degrees",
-            low=0.0,
-            high=180.0,
-            low_open=True,
-            high_open=True,
-        )
+    if args.fov is not None:
+        if args.calibration is not None:
+            raise UsageError("--fov: the calibration file gives the intrinsics; leave out --fov")
+        for name, deg in zip(("horizontal", "vertical"), args.fov, strict=True):
+            check_number(
+                "--fov",
+                deg,
+                f"the {name} field of view in degrees",
+                low=0.0,
+                high=180.0,
+                low_open=True,
+                high_open=True,
+            )
     check_number("--safe-distance", args.safe_distance, "a distance in metres", low=0.0, low_open=True)
     check_number("--risk-threshold", args.risk_threshold, "a risk level", low=0.0, low_open=True)
     check_count("--pictures", args.pictures, 0, "the number of pictures to draw")
+    if args.head_height is not None:
+        check_number("--head-height", args.head_height, "metres", low=0.2, high=3.0)
+    check_number("--head-height-sd", args.head_height_sd, "metres", low=0.0, high=1.0)
+    if args.image_size is not None and (args.image_size[0] < 2 or args.image_size[1] < 2):
+        raise UsageError(
+            f"--image-size: expected H W, integers >= 2, got {args.image_size[0]} {args.image_size[1]}"
+        )
+    if args.bev_size is not None and (args.bev_size[0] < 8 or args.bev_size[1] < 8):
+        raise UsageError(
+            f"--bev-size: expected H_B W_B, integers >= 8, got {args.bev_size[0]} {args.bev_size[1]}"
+        )
     check_out_dir("--out", args.out)
-    if not Path(args.checkpoint).is_file():
-        raise UsageError(f"--checkpoint: {args.checkpoint}: no such checkpoint file")
+    if points:
+        if args.checkpoint is not None:
+            raise UsageError("--checkpoint: --points analyses the given people without a model; leave it out")
+        if not sources:
+            raise UsageError(
+                "--points: give the camera: --calibration calib.json, --height H --pitch DEG, or "
+                "--self-calibrate (with boxes or head/feet points)"
+            )
+        if not Path(args.points).is_file():
+            raise UsageError(f"--points: {args.points}: no such file")
+    else:
+        if args.self_calibrate:
+            raise UsageError("--self-calibrate: needs --points PEOPLE.csv with boxes or head/feet points")
+        for flag, v in (("--image-size", args.image_size), ("--bev-size", args.bev_size)):
+            if v is not None:
+                raise UsageError(f"{flag}: only with --points (the model runs at --size)")
+        if not args.images:
+            raise UsageError("give one or more images (or --points PEOPLE.csv)")
+        if args.checkpoint is None:
+            raise UsageError(
+                "--checkpoint: a BEV-Net checkpoint is needed to analyse images without --points"
+            )
+        from sdca_models.network.bevnet import STRIDE
+
+        H, W = args.size
+        if H < 4 * STRIDE or W < 4 * STRIDE or H % STRIDE or W % STRIDE:
+            raise UsageError(
+                f"--size: expected H W as multiples of {STRIDE}, at least {4 * STRIDE}, got {H} {W}"
+            )
+        if not Path(args.checkpoint).is_file():
+            raise UsageError(f"--checkpoint: {args.checkpoint}: no such checkpoint file")
+    if args.calibration is not None and not Path(args.calibration).is_file():
+        raise UsageError(f"--calibration: {args.calibration}: no such file")
     for path in args.images:
         if not Path(path).is_file():
             what = "a folder" if Path(path).is_dir() else "no such file"
             raise UsageError(f"{path}: {what}; expected an image file (PNG, JPEG, ...)")
 
 
-def _run(args: argparse.Namespace) -> int:
+def _load_calibration(args: argparse.Namespace):
+    from sdca_models.app.calibration_file import load_calibration
+
+    try:
+        return load_calibration(args.calibration)
+    except UsageError as exc:
+        raise UsageError(f"--calibration: {exc}") from None
+
+
+def _calibration_camera(cal, size: tuple[int, int], what: str):
+    """The calibration's camera for images of ``size``: the same size, or a resized copy (same aspect)."""
+    if cal.image_size is None or tuple(cal.image_size) == tuple(size):
+        return cal.camera()
+    H0, W0 = cal.image_size
+    H, W = size
+    if abs(H / W - H0 / W0) > 0.01 * H0 / W0:
+        raise UsageError(
+            f"--calibration: it was made for {H0}x{W0} images but {what} is {H}x{W}, another shape; "
+            "a calibration holds for its own camera's images (or resized copies of them)"
+        )
+    return cal.camera(size)
+
+
+def _intrinsics(args: argparse.Namespace, size: tuple[int, int]) -> tuple[float, float, float, float]:
+    import sdca_geom as g
+
+    H, W = size
+    fov = args.fov if args.fov is not None else g.CITYUHK_FOV_DEG
+    return g.focal_from_fov(W, fov[0]), g.focal_from_fov(H, fov[1]), W / 2.0, H / 2.0
+
+
+class _Outputs:
+    """The output folder, written all at once: every file is made in a hidden folder beside ``--out``
+    and moved into it only when all are made, so a failure leaves ``--out`` as it was."""
+
+    def __init__(self, out):
+        import os
+        import tempfile
+        from pathlib import Path
+
+        self.out = Path(out)
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(
+            tempfile.mkdtemp(prefix=f".{self.out.name}.partial-{os.getpid()}-", dir=self.out.parent)
+        )
+
+    def path(self, rel: str):
+        p = self.tmp / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def commit(self) -> None:
+        import os
+        import shutil
+
+        for src in sorted(p for p in self.tmp.rglob("*") if p.is_file()):
+            dst = self.out / src.relative_to(self.tmp)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, dst)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def discard(self) -> None:
+        import shutil
+
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def _write_reports(
+    outputs: _Outputs, reports, uncertainty, pictures, header: list[str], table_head: str, rows, lines=None
+):
+    """The files every analysis writes: pictures, summary.json, images.json, people.csv, pairs.csv,
+    risk_histogram.png, report.md; returns the report's text."""
+    from sdca_models.app import analytics as A
+
+    for draw, rel in pictures:
+        draw(outputs.path(rel))
+    summary = A.summarize(reports)
+    A.write_json(outputs.path("summary.json"), summary.to_dict())
+    A.write_json(outputs.path("images.json"), [r.to_dict() for r in reports])
+    A.write_text(outputs.path("people.csv"), A.people_csv(reports, source_lines=lines))
+    A.write_text(outputs.path("pairs.csv"), A.pairs_csv(reports, uncertainty))
+    A.save_risk_histogram(summary, outputs.path("risk_histogram.png"))
+    text = "\n".join([*header, "", summary.markdown(), "", table_head, *rows, ""])
+    A.write_text(outputs.path("report.md"), text)
+    return text
+
+
+def _run_model(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     import torch
@@ -128,27 +271,47 @@ def _run(args: argparse.Namespace) -> int:
 
     import sdca_geom as g
     from sdca_models.app import analytics as A
+    from sdca_models.app import pairs as P
     from sdca_models.data import IMAGENET_MEAN, IMAGENET_STD
     from sdca_models.network.bevnet import density
 
-    _check_args(args)
+    cal = _load_calibration(args) if args.calibration is not None else None
     model, ckpt = load_model("--checkpoint", args.checkpoint)
     model.eval()
     magnification = checkpoint_magnification(ckpt)
     H, W = args.size
-    out = Path(args.out)
     mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(3, 1, 1)
-    fu = g.focal_from_fov(W, args.fov[0])
-    fv = g.focal_from_fov(H, args.fov[1])
-    reports, to_draw = [], []
+    fu, fv, uc, vc = _intrinsics(args, (H, W))
+    given = args.height is not None or cal is not None
+    if cal is not None:
+        pose = P.PoseUncertainty.from_calibration(cal)
+    elif args.height is not None:
+        pose = P.KNOWN_POSE
+    else:
+        pose = P.UNKNOWN
+    reports, cameras, to_draw = [], [], []
     for i, path in enumerate(tqdm(args.images, desc="analyse", disable=args.quiet, leave=False)):
-        img = _load_image(path, (H, W))
+        img, native = _load_image(path, (H, W), with_native_size=True)
         x = ((torch.from_numpy(img).permute(2, 0, 1).float() / 255 - mean) / std)[None]
-        given = args.height is not None
-        cam = g.GroundCamera.create(
-            args.height if given else 8.0, math.radians(args.pitch) if given else 0.6, fu, fv, W / 2, H / 2
-        )
+        if cal is not None:
+            if cal.image_size is None and native != (H, W):
+                raise UsageError(
+                    f"--calibration: it records no image size, so it holds only for {H}x{W} images; {path} "
+                    f"is {native[0]}x{native[1]}"
+                )
+            _calibration_camera(cal, native, path)  # refuses an image of another shape
+            # The model sees the image resized to --size: the calibration's intrinsics follow it.
+            cam = cal.camera((H, W) if cal.image_size is not None else None, dtype=torch.float32)
+        else:
+            cam = g.GroundCamera.create(
+                args.height if args.height is not None else 8.0,
+                math.radians(args.pitch) if args.pitch is not None else 0.6,
+                fu,
+                fv,
+                uc,
+                vc,
+            )
         with torch.no_grad():
             pred = model(x, cam, teacher_forcing=given)
         if not given:
@@ -159,56 +322,262 @@ def _run(args: argparse.Namespace) -> int:
             bev, cam, names=[name], safe_distance=args.safe_distance, risk_threshold=args.risk_threshold
         )
         reports.append(rep)
+        cameras.append(cam.to(torch.float64))
         if len(to_draw) < args.pictures:
-            to_draw.append((img, cam, bev.double(), rep, f"{i:03d}_{Path(path).stem}.png"))
-    # Written once every image is read and analysed: a bad image leaves no half-written folder.
-    pictures = [A.save_analysis_picture(*item[:4], out / "pictures" / item[4]) for item in to_draw]
-    summary = A.summarize(reports)
-    A.write_json(out / "summary.json", summary.to_dict())
-    A.write_json(out / "images.json", [r.to_dict() for r in reports])
-    A.write_text(out / "people.csv", A.people_csv(reports))
-    A.write_text(out / "pairs.csv", A.pairs_csv(reports))
-    A.save_risk_histogram(summary, out / "risk_histogram.png")
-    pose = "given" if args.height is not None else "predicted by the model"
+            item = (img, cam, bev.double(), rep)
+            to_draw.append(
+                (
+                    lambda p, item=item: A.save_analysis_picture(*item, p),
+                    f"pictures/{i:03d}_{Path(path).stem}.png",
+                )
+            )
+    uncertainty = P.uncertainties(reports, cameras, pose)
+    if cal is not None:
+        how = f"camera pose from {Path(args.calibration).name} ({cal.method})"
+    else:
+        how = "camera pose " + ("given" if args.height is not None else "predicted by the model")
+    header = [
+        "# sdca analyze",
+        "",
+        f"{len(reports)} images, BEV-Net {Path(args.checkpoint).name}, {how}, "
+        f"safe distance {args.safe_distance:g} m.",
+    ]
+    warnings = [f"{Path(args.calibration).name}: {w}" for w in cal.warnings] if cal is not None else []
+    if pose is P.UNKNOWN:
+        header += [
+            "",
+            "pairs.csv: the predicted pose's uncertainty is not known, so distance_sd_m and "
+            "p_closer are left empty.",
+        ]
+    return _finish(args, reports, uncertainty, to_draw, header, warnings=warnings)
+
+
+def _finish(args, reports, uncertainty, to_draw, header, lines=None, extra=None, warnings=()) -> int:
+    import sys
+
+    table_head = (
+        "| image | camera h (m) / pitch (°) | people | closer than d0 to someone | global risk (1/m²) |\n"
+        "|---|---|---:|---:|---:|"
+    )
     rows = [
         f"| {r.image} | {r.camera_height_m:.2f} / {r.camera_pitch_deg:.1f} | {r.num_people} | "
         f"{r.num_in_violation} | {r.global_risk_per_m2:.4f} |"
         for r in reports
     ]
-    text = "\n".join(
-        [
-            "# sdca analyze",
-            "",
-            f"{len(reports)} images, BEV-Net {Path(args.checkpoint).name}, camera pose {pose}, "
-            f"safe distance {args.safe_distance:g} m.",
-            "",
-            summary.markdown(),
-            "",
-            "| image | camera h (m) / pitch (°) | people | closer than d0 to someone | global risk (1/m²) |",
-            "|---|---|---:|---:|---:|",
-            *rows,
-            "",
-        ]
-    )
-    A.write_text(out / "report.md", text)
+    if warnings:
+        header = [*header, "", *[f"- warning: {w}" for w in warnings]]
+    outputs = _Outputs(args.out)
+    try:
+        for write in extra or ():
+            write(outputs)
+        text = _write_reports(outputs, reports, uncertainty, to_draw, header, table_head, rows, lines)
+        outputs.commit()
+    except BaseException:
+        outputs.discard()
+        raise
+    for w in warnings:
+        print(f"sdca analyze: warning: {w}", file=sys.stderr)
     if not args.quiet:
         print(text)
         print(
-            f"wrote {out}/report.md, summary.json, images.json, people.csv, pairs.csv and "
-            f"{len(pictures)} pictures"
+            f"wrote {args.out}/report.md, summary.json, images.json, people.csv, pairs.csv and "
+            f"{len(to_draw)} pictures"
         )
     return 0
+
+
+def _run_points(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    import sdca_geom as g
+    from sdca_models.app import analytics as A
+    from sdca_models.app import pairs as P
+    from sdca_models.app import points_analysis as PA
+    from sdca_models.app.people_file import read_people_csv
+
+    people = read_people_csv(args.points)
+    source = people.path
+    paths = list(args.images)
+    names = PA.match_images(people.images, paths, source) if paths else list(people.images)
+    cal = _load_calibration(args) if args.calibration is not None else None
+
+    # The image size the pixels refer to: the images' (one camera: one size), else the calibration's or
+    # --image-size.
+    images: dict[str, object] = {}
+    size = None
+    for path in paths:
+        img = _load_image(path)
+        if size is not None and tuple(img.shape[:2]) != size:
+            raise UsageError(
+                f"{path}: is {img.shape[0]}x{img.shape[1]} but {paths[0]} is {size[0]}x{size[1]}; the images "
+                "of one camera share a size"
+            )
+        size = (int(img.shape[0]), int(img.shape[1]))
+        if len(images) < args.pictures:
+            images[path] = img
+    if args.image_size is not None:
+        want = (int(args.image_size[0]), int(args.image_size[1]))
+        if size is not None and want != size:
+            raise UsageError(f"--image-size: {want[0]} {want[1]} but the images are {size[0]}x{size[1]}")
+        size = want
+    if size is None and cal is not None:
+        size = cal.image_size
+    if size is None:
+        raise UsageError(
+            "--image-size: give the size H W of the images the pixels of --points refer to (or the images)"
+        )
+    PA.check_points_inside(people.feet, people.lines, size, source, "feet")
+
+    warnings: list[str] = []
+    extra = []
+    calibration_used = cal
+    if cal is not None:
+        cam = _calibration_camera(cal, size, "the image" if paths else "--image-size")
+        pose = P.PoseUncertainty.from_calibration(cal)
+        how = f"camera from {Path(args.calibration).name} ({cal.method})"
+        warnings += [f"{Path(args.calibration).name}: {w}" for w in cal.warnings]
+    elif args.height is not None:
+        fu, fv, uc, vc = _intrinsics(args, size)
+        # float64 from the start: the given pose is exact, and so are the distances derived from it
+        t = lambda x: torch.tensor([float(x)], dtype=torch.float64)
+        cam = g.GroundCamera.create(t(args.height), t(math.radians(args.pitch)), t(fu), t(fv), t(uc), t(vc))
+        pose = P.KNOWN_POSE
+        how = "camera pose given"
+    else:
+        if people.head is None:
+            raise UsageError(
+                f"--self-calibrate: {source} has feet points only (image,u,v); it needs person boxes "
+                "(image,x1,y1,x2,y2) or head/feet points (image,head_u,head_v,feet_u,feet_v)"
+            )
+        PA.check_points_inside(people.head, people.lines, size, source, "head")
+        hh = args.head_height if args.head_height is not None else PA.head_height_for(people.kind)
+        # The people of the given images (all of them when no images are given): one camera.
+        use = np.isin(people.image, [people.images.index(n) for n in names if n in people.images])
+        calibration_used = PA.self_calibrate(
+            people.head[use],
+            people.feet[use],
+            _intrinsics(args, size),
+            size,
+            hh,
+            args.head_height_sd,
+            source=f"--self-calibrate: {source}",
+            columns_from_fit=people.kind == "boxes",
+        )
+        cam = calibration_used.camera()
+        pose = P.PoseUncertainty.from_calibration(calibration_used)
+        what = "top of the head (box tops)" if people.kind == "boxes" else "head centre"
+        how = (
+            f"camera self-calibrated from {int(use.sum())} people ({what} at {hh:g} m): "
+            f"{PA.pose_text(calibration_used, cam)}"
+        )
+        warnings += [f"self-calibration: {w}" for w in calibration_used.warnings]
+        from sdca_models.app.calibration_file import save_calibration
+
+        extra.append(lambda o, c=calibration_used: save_calibration(o.path("calibration.json"), c))
+
+    cam = cam.to(torch.float64)
+    bev_size = tuple(args.bev_size) if args.bev_size is not None else PA.default_bev_size(size)
+    reports, cameras, to_draw, lines = [], [], [], []
+    order = names if paths else people.images
+    for k, name in enumerate(order):
+        rows = people.of_image(name)
+        res = PA.analyze_points(
+            people.feet[rows],
+            cam,
+            bev_size,
+            name,
+            safe_distance=args.safe_distance,
+            risk_threshold=args.risk_threshold,
+        )
+        if len(res.dropped):
+            bad = ", ".join(str(int(people.lines[rows[i]])) for i in res.dropped[:5])
+            warnings.append(
+                f"{name}: {len(res.dropped)} people with their feet above the horizon have no ground point "
+                f"and are left out ({source} line(s) {bad}{', ...' if len(res.dropped) > 5 else ''})"
+            )
+        reports.append(res.report)
+        cameras.append(cam)
+        lines.append([int(people.lines[rows[i]]) for i in res.rows])
+        if len(to_draw) < args.pictures:
+            img = images.get(paths[k]) if paths else None
+            if img is None:
+                img = np.full((size[0], size[1], 3), 255, dtype=np.uint8)
+            item = (img, cam, res.bev_map, res.report)
+            to_draw.append(
+                (
+                    lambda p, item=item: A.save_analysis_picture(*item, p),
+                    f"pictures/{k:03d}_{Path(name).stem}.png",
+                )
+            )
+    uncertainty = P.uncertainties(reports, cameras, pose)
+    header = [
+        "# sdca analyze --points",
+        "",
+        f"{len(reports)} images, {people.n} people from {source.name} ({people.kind}), {how}; "
+        f"safe distance {args.safe_distance:g} m. Ground positions are the exact back-projections of the "
+        "feet points.",
+    ]
+    return _finish(args, reports, uncertainty, to_draw, header, lines=lines, extra=extra, warnings=warnings)
+
+
+def _run(args: argparse.Namespace) -> int:
+    _check_args(args)
+    if args.points is not None:
+        return _run_points(args)
+    return _run_model(args)
+
+
+EXAMPLES = """\
+examples:
+  sdca analyze cam1.jpg cam2.jpg --checkpoint run/best.pt --out analysis
+  sdca analyze --points people.csv --height 6 --pitch 30 --image-size 1536 2048 --out analysis
+  sdca analyze --points boxes.csv --self-calibrate frame1.jpg frame2.jpg --out analysis
+  sdca analyze --points people.csv --calibration calib.json --out analysis
+
+people.csv is image,u,v (feet pixels), image,x1,y1,x2,y2[,score] (person boxes) or
+image,head_u,head_v,feet_u,feet_v; see docs/application.md.
+"""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "analyze",
-        help="assess social distancing in camera images with a trained BEV-Net",
-        description="Predict the camera pose and the BEV map of people in each image, then report people in "
-        "metres, pairs closer than the safe distance, local/global risk and compliance, with pictures.",
+        help="assess social distancing in camera images (a trained BEV-Net, or your own detections)",
+        description="Report people in metres, pairs closer than the safe distance (with the distance's "
+        "uncertainty), local/global risk and compliance, with pictures: from a trained BEV-Net's BEV map of "
+        "each image, or from your own detections (--points) placed exactly on the ground by the camera.",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("images", nargs="+", help="image files (PNG, JPEG, ...)")
-    p.add_argument("--checkpoint", required=True, help="a BEV-Net checkpoint written by sdca train")
+    p.add_argument("images", nargs="*", help="image files (PNG, JPEG, ...); optional with --points")
+    p.add_argument("--checkpoint", help="a BEV-Net checkpoint written by sdca train")
+    p.add_argument(
+        "--points",
+        metavar="PEOPLE.csv",
+        help="your own detections: image,u,v (feet) or image,x1,y1,x2,y2[,score] (boxes) or "
+        "image,head_u,head_v,feet_u,feet_v; no model is run",
+    )
+    p.add_argument(
+        "--calibration", metavar="CALIB.json", help="camera pose and intrinsics from sdca calibrate's file"
+    )
+    p.add_argument(
+        "--self-calibrate",
+        action="store_true",
+        help="with --points boxes or head/feet points: calibrate the camera from all the given images' "
+        "people first (one fixed camera)",
+    )
+    p.add_argument(
+        "--head-height",
+        type=float,
+        help=f"with --self-calibrate: height of the head points in metres (default {1.70} for the tops of "
+        f"boxes, {1.60} for head centres)",
+    )
+    p.add_argument(
+        "--head-height-sd", type=float, default=0.07, help="spread of people's head heights, m (0.07)"
+    )
     p.add_argument("--out", default="sdca-analysis", help="output folder (default ./sdca-analysis)")
     p.add_argument(
         "--size",
@@ -219,10 +588,23 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="image size the model runs at (default 384 512; multiples of 8, at least 32)",
     )
     p.add_argument(
+        "--image-size",
+        type=int,
+        nargs=2,
+        metavar=("H", "W"),
+        help="with --points and no images: the size of the images the pixels refer to",
+    )
+    p.add_argument(
+        "--bev-size",
+        type=int,
+        nargs=2,
+        metavar=("H_B", "W_B"),
+        help="with --points: the BEV map's size (default the image's, at most 512 on its long side)",
+    )
+    p.add_argument(
         "--fov",
         type=float,
         nargs=2,
-        default=(57.7, 44.6),
         metavar=("H_DEG", "V_DEG"),
         help="camera field of view, horizontal and vertical (default CityUHK-X's 57.7 44.6)",
     )
