@@ -179,6 +179,11 @@ class TestAtomicSave:
         kept = {n for n, keep in names.items() if keep} | {"last.pt"}
         assert set(os.listdir(tmp_path)) == kept
 
+    def test_loads_onto_the_device(self, tmp_path, device):
+        d = load_checkpoint(atomic_save(_ckpt(1.5), tmp_path / "a.pt"), map_location=device)
+        assert d["model"]["w"].device.type == device.type
+        assert torch.equal(d["model"]["w"].cpu(), torch.full((3,), 1.5))
+
 
 class TestLoadErrors:
     def test_missing(self, tmp_path):

@@ -111,6 +111,14 @@ class TestUseChannelsLast:
             assert use_channels_last(False, CPU, isa="avx2") is False
             assert use_channels_last(False, torch.device("cuda"), isa="avx2") is False
 
+    def test_on_each_device(self, device):
+        # Refused on the CPU's AVX2 path only; another device's kernels are not oneDNN's.
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            granted = use_channels_last(True, device, isa="avx2", mkldnn_enabled=True)
+        assert granted is (device.type != "cpu")
+        assert len(caught) == int(device.type == "cpu")
+
     def test_default_detection_is_used(self, monkeypatch):
         monkeypatch.setattr(runtime, "onednn_cpu_isa", lambda: "avx2")
         with pytest.warns(UserWarning, match="channels_last = true ignored"):
