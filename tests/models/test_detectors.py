@@ -34,24 +34,50 @@ def _iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def near_scene():
-    """A synthetic 384×512 image from a low camera (2.6 m, 12°): a few people 45–175 px tall."""
+def near_render():
+    """A synthetic 384×512 render from a low camera (2.6 m, 12°): a few people 45–175 px tall, with its
+    camera and BEV points (the generator's own world → BEV projection)."""
     from sdca_models.data.synthetic import SynthConfig
     from sdca_models.data.synthetic.render import render_image
     from sdca_models.data.synthetic.scene import sample_scene
 
     cfg = SynthConfig(image_size=(384, 512), people_range=(3, 8), num_scenes=1, images_per_scene=1, seed=7)
-    im = render_image(cfg, sample_scene(cfg, 0), 0, pose=(2.6, math.radians(12)))
-    image = np.ascontiguousarray(im.image.transpose(1, 2, 0))
-    head, feet = np.asarray(im.head_uv, float), np.asarray(im.feet_uv, float)
+    return render_image(cfg, sample_scene(cfg, 0), 0, pose=(2.6, math.radians(12)))
+
+
+@pytest.fixture(scope="module")
+def near_scene(near_render):
+    """The render as an (H, W, 3) uint8 image and its people's boxes ``(K, 4)``."""
+    image = np.ascontiguousarray(near_render.image.transpose(1, 2, 0))
+    head, feet = np.asarray(near_render.head_uv, float), np.asarray(near_render.feet_uv, float)
     # true person boxes: from above the head centre (≈ 1/14 of the height) to the feet, aspect 0.4
     h = (feet[:, 1] - head[:, 1]) * 15 / 14
     truth = np.stack([feet[:, 0] - 0.2 * h, feet[:, 1] - h, feet[:, 0] + 0.2 * h, feet[:, 1]], -1)
     return image, truth
 
 
+def _batch(im) -> dict:
+    """A batch of one image, as the data layer gives it (ImageNet-normalised image, camera fields)."""
+    import torch
+
+    from sdca_models.data import IMAGENET_MEAN, IMAGENET_STD
+
+    x = torch.from_numpy(im.image).float() / 255.0
+    x = (x - torch.tensor(IMAGENET_MEAN).view(3, 1, 1)) / torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    H, W = im.image.shape[1:]
+    return {
+        "image": x[None],
+        "bev_map": torch.zeros(1, 1, H, W),
+        "camera_height": torch.tensor([im.height], dtype=torch.float32),
+        "camera_angle": torch.tensor([im.pitch], dtype=torch.float32),
+        "camera_fu": torch.tensor([im.fu], dtype=torch.float32),
+        "camera_fv": torch.tensor([im.fv], dtype=torch.float32),
+    }
+
+
 @needs_cv2
 class TestDetectPeople:
+    @pytest.mark.slow  # the render: 3–7 s on 2 busy cores
     def test_finds_a_true_person_on_a_synthetic_scene(self, near_scene):
         image, truth = near_scene
         boxes = detect_people(image, upscale=1.0)
@@ -60,6 +86,7 @@ class TestDetectPeople:
         # at least one detection is a true person: IoU >= 0.3 with an annotated person's box
         assert _iou_matrix(boxes[:, :4], truth).max() >= 0.3
 
+    @pytest.mark.slow  # the render: 3–7 s on 2 busy cores
     def test_boxes_are_well_formed(self, near_scene):
         image, _ = near_scene
         H, W = image.shape[:2]
@@ -76,6 +103,7 @@ class TestDetectPeople:
         np.fill_diagonal(iou, 0.0)
         assert iou.max() <= 0.45 + 1e-6
 
+    @pytest.mark.slow  # the render: 3–7 s on 2 busy cores
     def test_tight_boxes_are_the_windows_without_the_inria_margin(self, near_scene):
         image, _ = near_scene
         raw = detect_people(image, tight=False)
@@ -177,3 +205,115 @@ def test_the_detector_is_built_once():
     first = hog_module._HOG
     detect_people(np.zeros((128, 64, 3), np.uint8))
     assert hog_module._HOG is first is not None
+
+
+class TestDetHog:
+    @pytest.mark.slow  # the render: 3–7 s on 2 busy cores
+    def test_batch_images_come_back_as_the_uint8_image(self, near_render):
+        from sdca_models.app.detectors.baseline import batch_images_uint8
+
+        back = batch_images_uint8(_batch(near_render))
+        assert back.shape == (1, 384, 512, 3) and back.dtype == np.uint8
+        # normalise → de-normalise in float32 loses < 0.5 of a level: the rounding gives the original
+        np.testing.assert_array_equal(back[0], near_render.image.transpose(1, 2, 0))
+
+    @pytest.mark.slow  # the render: 3–7 s on 2 busy cores
+    def test_a_box_at_a_persons_feet_lands_on_their_bev_point(self, near_render, monkeypatch):
+        import sdca_models.app.detectors.hog as hog
+        from sdca_models.app.detectors.baseline import det_hog_predictor
+
+        j = int(np.argmax(near_render.feet_uv[:, 1] - near_render.head_uv[:, 1]))  # the tallest person
+        fu, fv = near_render.feet_uv[j]
+        seen = []
+
+        def fake(image, **opts):
+            seen.append((image.shape, image.dtype, opts["upscale"]))
+            return np.array([[fu - 20, fv - 150, fu + 20, fv, 1.5]], np.float32)
+
+        monkeypatch.setattr(hog, "detect_people", fake)
+        bev = det_hog_predictor(sigma=5.0)(_batch(near_render))
+        assert seen == [((384, 512, 3), np.uint8, 2.0)]
+        assert bev.shape == (1, 1, 384, 512)
+        # one person's mass (a Gaussian of σ = 5 px well inside the map sums to 1)
+        assert float(bev.sum()) == pytest.approx(1.0, abs=0.02)
+        # its peak at the generator's own world → BEV point of that person (to a pixel)
+        peak = np.unravel_index(int(bev[0, 0].argmax()), bev.shape[-2:])
+        np.testing.assert_allclose(peak[::-1], near_render.bev_uv[j], atol=1.0)
+
+    @pytest.mark.slow  # the render: 3–7 s on 2 busy cores
+    def test_scores_below_the_threshold_are_dropped(self, near_render, monkeypatch):
+        import sdca_models.app.detectors.hog as hog
+        from sdca_models.app.detectors.baseline import det_hog_predictor
+
+        fu, fv = near_render.feet_uv[0]
+        box = np.array([[fu - 20, fv - 150, fu + 20, fv, 0.3]], np.float32)
+        monkeypatch.setattr(hog, "detect_people", lambda image, **opts: box)
+        assert float(det_hog_predictor(score_threshold=0.5)(_batch(near_render)).sum()) == 0.0
+        assert float(det_hog_predictor(score_threshold=0.2)(_batch(near_render)).sum()) > 0.9
+
+    @needs_cv2
+    @pytest.mark.slow  # the render: 3–7 s on 2 busy cores
+    def test_the_real_detector_puts_people_in_the_bev(self, near_render):
+        from sdca_models.app.detectors.baseline import det_hog_predictor
+
+        bev = det_hog_predictor(upscale=1.0)(_batch(near_render))[0, 0].numpy()
+        assert bev.sum() >= 0.5
+        # the strongest BEV peak lies within 10 BEV px (σ = 5) of a true person
+        peak = np.array(np.unravel_index(int(bev.argmax()), bev.shape)[::-1], float)
+        assert np.linalg.norm(near_render.bev_uv - peak, axis=1).min() <= 10.0
+
+    def test_missing_opencv_fails_at_the_call(self, monkeypatch):
+        from sdca_models.app.detectors.baseline import det_hog_predictor
+
+        real_import = builtins.__import__
+
+        def no_cv2(name, *args, **kwargs):
+            if name == "cv2":
+                raise ModuleNotFoundError("No module named 'cv2'")
+            return real_import(name, *args, **kwargs)
+
+        monkeypatch.setattr(builtins, "__import__", no_cv2)
+        with pytest.raises(ImportError, match=r"pip install 'sdca\[detect\]'"):
+            det_hog_predictor()
+
+
+class TestEvaluateCommand:
+    """``sdca evaluate --baseline det-hog``: the row runs end to end; mistakes are one line, exit 2."""
+
+    @needs_cv2
+    def test_det_hog_row_runs(self, tiny_data, tmp_path, capsys):
+        import json
+
+        from sdca_models.app.cli import main
+
+        out = tmp_path / "eval"
+        argv = ["evaluate", "--data", str(tiny_data), "--baseline", "det-hog", "--max-images", "2"]
+        assert main([*argv, "--out", str(out), "--quiet", "--json"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        assert report["baseline"] == "det-hog" and "HOG" in report["baseline_description"]
+        assert (out / "metrics.json").is_file()
+
+    def test_missing_opencv_is_one_line_and_writes_nothing(self, tiny_data, tmp_path, capsys, monkeypatch):
+        from sdca_models.app.cli import main
+
+        real_import = builtins.__import__
+
+        def no_cv2(name, *args, **kwargs):
+            if name == "cv2":
+                raise ModuleNotFoundError("No module named 'cv2'")
+            return real_import(name, *args, **kwargs)
+
+        monkeypatch.setattr(builtins, "__import__", no_cv2)
+        out = tmp_path / "eval"
+        assert main(["evaluate", "--data", str(tiny_data), "--baseline", "det-hog", "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "pip install 'sdca[detect]'" in err and "--baseline det-hog" in err
+        assert not out.exists()
+
+    @pytest.mark.parametrize("value", ["0", "-1", "nan", "100"])
+    def test_a_bad_upscale_is_named(self, tiny_data, tmp_path, capsys, value):
+        from sdca_models.app.cli import main
+
+        argv = ["evaluate", "--data", str(tiny_data), "--baseline", "det-hog", "--hog-upscale", value]
+        assert main([*argv, "--out", str(tmp_path / "eval")]) == 2
+        assert "--hog-upscale" in capsys.readouterr().err

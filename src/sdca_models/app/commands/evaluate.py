@@ -57,6 +57,7 @@ def _run(args: argparse.Namespace) -> int:
 
     needs_model = args.baseline is None or args.baseline in MODEL_BASELINES
     _check_args(args, needs_model)
+    hog = _det_hog(args) if args.baseline == "det-hog" else None
     detector = PseudoDetector(
         recall=args.det_recall,
         occluded_recall=args.det_occluded_recall,
@@ -87,7 +88,7 @@ def _run(args: argparse.Namespace) -> int:
             opts["magnification"] = magnification
         if args.baseline.startswith("det-pseudo"):
             opts["detector"] = detector
-        predictor = baseline_predictor(args.baseline, model, **opts)
+        predictor = hog or baseline_predictor(args.baseline, model, **opts)
     if args.out is not None:
         out = Path(args.out)
     elif args.checkpoint is not None:
@@ -112,7 +113,7 @@ def _run(args: argparse.Namespace) -> int:
     info = {
         "checkpoint": str(args.checkpoint) if args.checkpoint else None,
         "baseline": args.baseline,
-        "baseline_description": BASELINES.get(args.baseline) if args.baseline else None,
+        "baseline_description": _baselines(BASELINES).get(args.baseline) if args.baseline else None,
         "data": str(args.data),
         "split": args.split,
         "protocol": args.protocol,
@@ -137,15 +138,35 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _baselines(evaluation_rows: dict[str, str]) -> dict[str, str]:
+    """The evaluation room's baselines and the application room's (``det-hog``: a detector's boxes)."""
+    from sdca_models.app.detectors.baseline import APP_BASELINES
+
+    return {**evaluation_rows, **APP_BASELINES}
+
+
+def _det_hog(args: argparse.Namespace):
+    """The det-hog predictor (sdca_models.app.detectors.baseline), or one line when OpenCV is missing."""
+    from sdca_models.app.detectors.baseline import det_hog_predictor
+
+    check_number("--hog-upscale", args.hog_upscale, "an image scale factor", low=0.0, high=8.0, low_open=True)
+    try:
+        return det_hog_predictor(sigma=args.sigma, upscale=args.hog_upscale)
+    except ImportError as exc:
+        raise UsageError(f"--baseline det-hog: {exc}") from None
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    from sdca_models.evaluation.baselines import BASELINES
+    from sdca_models.evaluation import baselines
+
+    rows = _baselines(baselines.BASELINES)
 
     p = sub.add_parser(
         "evaluate",
         help="score a checkpoint or a baseline on a split: Table 1 columns (markdown, JSON, per-image CSV)",
         description="Run a BEV-Net checkpoint or a baseline over a split and report BEV MSE, Chamfer D, "
         "local risk IoU and global risk MSE (sdca_geom.evaluate_sdca). Baselines: "
-        + "; ".join(f"{k}: {v}" for k, v in BASELINES.items()),
+        + "; ".join(f"{k}: {v}" for k, v in rows.items()),
     )
     p.add_argument(
         "checkpoint",
@@ -158,7 +179,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="test", help="part of the split file (default test)")
     p.add_argument("--protocol", default="mixed", choices=["mixed", "scene"])
     p.add_argument("--split-file", default=None)
-    p.add_argument("--baseline", default=None, choices=sorted(BASELINES))
+    p.add_argument("--baseline", default=None, choices=sorted(rows))
     p.add_argument("--plane-height", type=float, default=1.75, help="head plane of the CC baselines (m)")
     p.add_argument(
         "--sigma", type=float, default=5.0, help="BEV sigma (px) of cc-oracle-points and the det rows"
@@ -175,6 +196,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--det-noise", type=float, default=0.05, help="box-edge noise, share of the box height (0.05)"
     )
     det.add_argument("--det-seed", type=int, default=0, help="random seed (0)")
+    p.add_argument("--hog-upscale", type=float, default=2.0, help="det-hog: scale the image before HOG (2)")
     p.add_argument("--teacher-forcing", action="store_true", help="warp with the GT pose (diagnostic)")
     p.add_argument(
         "--gt-from",
