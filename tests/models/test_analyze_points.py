@@ -467,3 +467,142 @@ class TestRefusals:
             main(self._argv(src, tmp_path))
         assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
         assert not list(tmp_path.glob(".o.partial-*"))
+
+
+def _tight_boxes(world, h, pitch, K, stature=PA.STATURE_M):
+    """Axis-aligned boxes whose bottom centre is the feet and whose top is the top of the head's row."""
+    feet = _project(world, h, pitch, K)
+    top = _project(world, h, pitch, K, z=stature)
+    half = 0.2 * (feet[:, 1] - top[:, 1])
+    return np.stack(
+        [feet[:, 0] - half, top[:, 1], feet[:, 0] + half, feet[:, 1], np.full(len(feet), 0.9)], -1
+    )
+
+
+class TestDetector:
+    def test_boxes_of_the_detector_go_through_the_points_path(self, tmp_path, monkeypatch):
+        from skimage import io
+
+        import sdca_models.app.detectors.hog as hog
+
+        h, pitch = 6.0, math.radians(30.0)
+        K = _intrinsics()
+        png = tmp_path / "cam.png"
+        io.imsave(png, np.full((*SIZE, 3), 120, np.uint8), check_contrast=False)
+        seen = []
+
+        def fake(image, **options):
+            seen.append(image.shape)
+            return _tight_boxes(WORLD_A[:5], h, pitch, K).astype(np.float32)
+
+        monkeypatch.setattr(hog, "detect_people", fake)
+        out = tmp_path / "o"
+        argv = ["analyze", str(png), "--detector", "hog", "--height", "6", "--pitch", "30", "--pictures", "0"]
+        assert main([*argv, "--out", str(out), "--quiet"]) == 0
+        assert seen == [(*SIZE, 3)]  # the image at its own size
+        pairs = {(int(r["i"]), int(r["j"])): float(r["distance_m"]) for r in _read_csv(out / "pairs.csv")}
+        assert pairs == pytest.approx({k: d for k, d in _truth_pairs(WORLD_A[:5]).items()}, abs=1e-4)
+        boxes = _read_csv(out / "boxes.csv")  # the detections, a people file of their own
+        assert len(boxes) == 5 and list(boxes[0]) == ["image", "x1", "y1", "x2", "y2", "score"]
+        assert [int(p["source_line"]) for p in _read_csv(out / "people.csv")] == [2, 3, 4, 5, 6]
+
+    def test_the_real_hog_detector_runs(self, tmp_path):
+        pytest.importorskip("cv2")
+        from skimage import io
+
+        png = tmp_path / "blank.png"
+        io.imsave(png, np.full((256, 192, 3), 200, np.uint8), check_contrast=False)
+        out = tmp_path / "o"
+        argv = ["analyze", str(png), "--detector", "hog", "--height", "4", "--pitch", "20", "--pictures", "0"]
+        assert main([*argv, "--out", str(out), "--quiet"]) == 0
+        (rep,) = json.loads((out / "images.json").read_text())
+        assert rep["num_people"] == 0  # nobody in a blank image
+
+    def test_refusals(self, tmp_path, capsys, monkeypatch):
+        from skimage import io
+
+        png = tmp_path / "cam.png"
+        io.imsave(png, np.full((*SIZE, 3), 120, np.uint8), check_contrast=False)
+        good = _write_csv(tmp_path / "p.csv", ["image", "u", "v"], [("cam.png", 1, 2)])
+        base = ["analyze", str(png), "--detector", "hog", "--out", str(tmp_path / "o")]
+        _usage_error(capsys, [*base, "--points", str(good)], "--points and --detector")
+        _usage_error(capsys, [*base, "--checkpoint", "x.pt"], "--checkpoint")
+        _usage_error(capsys, ["analyze", "--detector", "hog"], "--detector", "images")
+        clip = tmp_path / "clip.mp4"
+        clip.write_bytes(b"not a video")
+        _usage_error(capsys, ["analyze", str(clip), "--detector", "hog"], "clip.mp4", "--every")
+        _usage_error(capsys, ["analyze", str(clip), "--every", "1"], "--every", "--detector")
+        _usage_error(capsys, ["analyze", str(clip), "--every", "0", "--detector", "hog"], "--every")
+        _usage_error(
+            capsys, ["analyze", str(clip), str(png), "--every", "1", "--detector", "hog"], "one video"
+        )
+        _usage_error(capsys, ["analyze", str(clip), "--every", "1", "--detector", "hog"], "clip.mp4")
+        import builtins
+
+        real_import = builtins.__import__
+
+        def no_cv2(name, *a, **k):
+            if name == "cv2":
+                raise ImportError("No module named 'cv2'")
+            return real_import(name, *a, **k)
+
+        monkeypatch.setattr(builtins, "__import__", no_cv2)
+        _usage_error(
+            capsys, [*base, "--height", "6", "--pitch", "30", "--quiet"], "--detector hog", "sdca[detect]"
+        )
+        assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+class TestVideo:
+    def test_one_calibration_for_all_frames_and_a_time_series(self, tmp_path, monkeypatch):
+        av = pytest.importorskip("av")
+        import sdca_models.app.detectors.hog as hog
+
+        h, pitch = 5.0, math.radians(35.0)
+        size = (240, 320)
+        K = _intrinsics(size)
+        rng = np.random.default_rng(11)
+        # frame k's crowd: 8 people apart, then a pair closing in to 1.0 m at frame 2
+        base = np.stack([rng.uniform(5, 12, 8), rng.uniform(-3, 3, 8)], -1)
+        crowds = []
+        for k in range(3):
+            w = base.copy()
+            w[0] = [8.0, -4.0]
+            w[1] = [8.0, -4.0 + (3.0, 2.0, 1.0)[k]]
+            crowds.append(w)
+        path = tmp_path / "clip.mp4"
+        codec = "libx264" if "libx264" in av.codecs_available else "mpeg4"
+        fps = 4
+        with av.open(str(path), "w") as out:
+            stream = out.add_stream(codec, rate=fps)
+            stream.width, stream.height, stream.pix_fmt = size[1], size[0], "yuv420p"
+            for i in range(3 * fps):
+                img = np.full((*size, 3), 40 * (i // fps) + 20, np.uint8)  # the second encodes the crowd
+                for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                    out.mux(packet)
+            for packet in stream.encode():
+                out.mux(packet)
+
+        def fake(image, **options):
+            k = round((float(image.mean()) - 20) / 40)
+            return _tight_boxes(crowds[k], h, pitch, K).astype(np.float32)
+
+        monkeypatch.setattr(hog, "detect_people", fake)
+        out = tmp_path / "o"
+        argv = ["analyze", str(path), "--every", "1", "--detector", "hog", "--pictures", "1"]
+        assert main([*argv, "--out", str(out), "--quiet"]) == 0
+        cal = json.loads((out / "calibration.json").read_text())
+        assert cal["n_pairs"] == 24  # every frame's people, pooled
+        assert cal["height_m"] == pytest.approx(h, rel=2e-3) and cal["pitch_deg"] == pytest.approx(
+            35.0, abs=0.05
+        )
+        ts = _read_csv(out / "timeseries.csv")
+        assert [float(r["time_s"]) for r in ts] == pytest.approx([0.0, 1.0, 2.0], abs=0.01)
+        assert [int(r["num_people"]) for r in ts] == [8, 8, 8]
+        for r, w in zip(ts, crowds, strict=True):
+            assert int(r["num_in_violation"]) == len({i for p in _truth_pairs(w) for i in p})
+        pairs = _read_csv(out / "pairs.csv")
+        last = [p for p in pairs if p["image"] == ts[2]["image"] and (int(p["i"]), int(p["j"])) == (0, 1)]
+        assert len(last) == 1 and float(last[0]["distance_m"]) == pytest.approx(1.0, rel=3e-3)
+        assert (out / "timeseries.png").is_file()

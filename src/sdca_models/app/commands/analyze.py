@@ -85,11 +85,17 @@ def _load_image(path, size=None, with_native_size=False):
     return (out, native) if with_native_size else out
 
 
+#: File suffixes taken for videos (analysed frame by frame with ``--every``).
+VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".wmv", ".flv")
+
+
 def _check_args(args: argparse.Namespace) -> None:
     """Every user mistake in the arguments named before a file is read, a model loaded or a file written."""
     from pathlib import Path
 
-    points = args.points is not None
+    if args.points is not None and args.detector is not None:
+        raise UsageError("--points and --detector: give your own detections or a detector, not both")
+    points = args.points is not None or args.detector is not None
     if (args.height is None) != (args.pitch is None):
         raise UsageError("give both --height and --pitch, or neither (then the model predicts them)")
     given = args.height is not None
@@ -137,19 +143,38 @@ def _check_args(args: argparse.Namespace) -> None:
             f"--bev-size: expected H_B W_B, integers >= 8, got {args.bev_size[0]} {args.bev_size[1]}"
         )
     check_out_dir("--out", args.out)
+    videos = [p for p in args.images if Path(p).suffix.lower() in VIDEO_SUFFIXES]
+    if args.every is not None:
+        check_number("--every", args.every, "the seconds between analysed frames", low=0.0, low_open=True)
+        if len(args.images) != 1:
+            raise UsageError(f"--every: expected one video file, got {len(args.images)} inputs")
+        if args.detector is None:
+            raise UsageError("--every: a video is analysed with --detector hog")
+    elif videos:
+        raise UsageError(
+            f"{videos[0]}: a video; give --every SECONDS (and --detector hog) to analyse its frames"
+        )
     if points:
+        flag = "--points" if args.points is not None else "--detector"
         if args.checkpoint is not None:
-            raise UsageError("--checkpoint: --points analyses the given people without a model; leave it out")
-        if not sources:
+            raise UsageError(f"--checkpoint: {flag} analyses people without a model; leave it out")
+        if args.detector is not None:
+            if not args.images:
+                raise UsageError("--detector: give the images (or the video) to detect people in")
+            if not sources:  # no pose given: calibrate from the detected people
+                args.self_calibrate = True
+        elif not sources:
             raise UsageError(
                 "--points: give the camera: --calibration calib.json, --height H --pitch DEG, or "
                 "--self-calibrate (with boxes or head/feet points)"
             )
-        if not Path(args.points).is_file():
+        if args.points is not None and not Path(args.points).is_file():
             raise UsageError(f"--points: {args.points}: no such file")
     else:
         if args.self_calibrate:
-            raise UsageError("--self-calibrate: needs --points PEOPLE.csv with boxes or head/feet points")
+            raise UsageError(
+                "--self-calibrate: needs --points PEOPLE.csv with boxes or head/feet points, or --detector"
+            )
         for flag, v in (("--image-size", args.image_size), ("--bev-size", args.bev_size)):
             if v is not None:
                 raise UsageError(f"{flag}: only with --points (the model runs at --size)")
@@ -386,6 +411,152 @@ def _finish(args, reports, uncertainty, to_draw, header, lines=None, extra=None,
     return 0
 
 
+def _inputs_from_csv(args: argparse.Namespace):
+    """People, image names, image size and the images to draw on, from ``--points`` (and the images)."""
+    from sdca_models.app import points_analysis as PA
+    from sdca_models.app.people_file import read_people_csv
+
+    people = read_people_csv(args.points)
+    source = people.path
+    paths = list(args.images)
+    names = PA.match_images(people.images, paths, source) if paths else list(people.images)
+    # The image size the pixels refer to: the images' (one camera: one size), else --image-size or the
+    # calibration's.
+    images: dict[str, object] = {}
+    size = None
+    for path, name in zip(paths, names if paths else [], strict=True):
+        img = _load_image(path)
+        size = _same_size(size, img, path, paths[0])
+        if len(images) < args.pictures:
+            images[name] = img
+    return people, names, _resolve_size(args, size), images, None, []
+
+
+def _same_size(size, img, path, first):
+    if size is not None and tuple(img.shape[:2]) != size:
+        raise UsageError(
+            f"{path}: is {img.shape[0]}x{img.shape[1]} but {first} is {size[0]}x{size[1]}; the images of one "
+            "camera share a size"
+        )
+    return (int(img.shape[0]), int(img.shape[1]))
+
+
+def _resolve_size(args: argparse.Namespace, size):
+    if args.image_size is not None:
+        want = (int(args.image_size[0]), int(args.image_size[1]))
+        if size is not None and want != size:
+            raise UsageError(f"--image-size: {want[0]} {want[1]} but the images are {size[0]}x{size[1]}")
+        size = want
+    if size is None and args.calibration is not None:
+        size = _load_calibration(args).image_size
+    if size is None:
+        raise UsageError(
+            "--image-size: give the size H W of the images the pixels of --points refer to (or the images)"
+        )
+    return size
+
+
+def _detect(img, path):
+    from sdca_models.app.detectors.hog import detect_people
+
+    try:
+        return detect_people(img)
+    except ImportError as exc:
+        raise UsageError(f"--detector hog: {exc}") from None
+    except ValueError as exc:
+        raise UsageError(f"--detector hog: {path}: {exc}") from None
+
+
+def _inputs_from_detector(args: argparse.Namespace):
+    """People (boxes) found by ``--detector`` in the images or the video's frames, as a people file."""
+    from pathlib import Path
+
+    import numpy as np
+    from tqdm import tqdm
+
+    from sdca_models.app.people_file import People
+
+    if args.every is not None:
+        from sdca_models.app.video import read_frames
+
+        video = args.images[0]
+        try:
+            frames = read_frames(video, args.every)
+        except ImportError as exc:
+            raise UsageError(f"--every: {exc}") from None
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        stem = Path(video).stem
+
+        def items():
+            try:
+                for t, frame in frames:
+                    yield f"{stem}@{t:09.3f}s", frame, t
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
+
+        source = Path(video)
+    else:
+        bare = [Path(p).name for p in args.images]
+
+        def items():
+            for p in args.images:
+                name = Path(p).name if bare.count(Path(p).name) == 1 else str(p)
+                yield name, _load_image(p), None
+
+        source = Path(args.images[0])
+    boxes, image, names, images, times = [], [], [], {}, {}
+    size = None
+    for name, img, t in tqdm(items(), desc="detect", disable=args.quiet, leave=False):
+        size = _same_size(size, img, name, names[0] if names else name)
+        b = _detect(img, name)
+        boxes.append(np.asarray(b, dtype=np.float64).reshape(-1, 5))
+        image += [len(names)] * len(b)
+        names.append(name)
+        if t is not None:
+            times[name] = float(t)
+        if len(images) < args.pictures:
+            images[name] = img
+    if not names:
+        raise UsageError(f"{source}: no frames (is --every longer than the video?)")
+    allb = np.concatenate(boxes)
+    x = 0.5 * (allb[:, 0] + allb[:, 2])
+    people = People(
+        feet=np.stack([x, allb[:, 3]], -1),
+        head=np.stack([x, allb[:, 1]], -1),
+        score=allb[:, 4],
+        image=np.asarray(image, dtype=np.int64),
+        images=list(names),
+        lines=np.arange(2, 2 + len(allb), dtype=np.int64),  # each box's line in boxes.csv (written below)
+        kind="boxes",
+        path=Path("boxes.csv"),
+    )
+    text = _boxes_csv(people, allb)
+    write = [lambda o: _write_text(o.path("boxes.csv"), text)]
+    return people, names, _resolve_size(args, size), images, times, write
+
+
+def _write_text(path, text):
+    from sdca_models.app import analytics as A
+
+    return A.write_text(path, text)
+
+
+def _boxes_csv(people, boxes) -> str:
+    """The detections as a people file (boxes layout): ``--points boxes.csv`` analyses them again."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["image", "x1", "y1", "x2", "y2", "score"])
+    for k in range(people.n):
+        w.writerow(
+            [people.images[people.image[k]], *boxes[k, :4].round(2).tolist(), round(float(boxes[k, 4]), 4)]
+        )
+    return buf.getvalue()
+
+
 def _run_points(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -396,46 +567,21 @@ def _run_points(args: argparse.Namespace) -> int:
     from sdca_models.app import analytics as A
     from sdca_models.app import pairs as P
     from sdca_models.app import points_analysis as PA
-    from sdca_models.app.people_file import read_people_csv
 
-    people = read_people_csv(args.points)
+    if args.detector is not None:
+        people, names, size, images, times, extra = _inputs_from_detector(args)
+        title = f"# sdca analyze --detector {args.detector}"
+    else:
+        people, names, size, images, times, extra = _inputs_from_csv(args)
+        title = "# sdca analyze --points"
     source = people.path
-    paths = list(args.images)
-    names = PA.match_images(people.images, paths, source) if paths else list(people.images)
     cal = _load_calibration(args) if args.calibration is not None else None
-
-    # The image size the pixels refer to: the images' (one camera: one size), else the calibration's or
-    # --image-size.
-    images: dict[str, object] = {}
-    size = None
-    for path in paths:
-        img = _load_image(path)
-        if size is not None and tuple(img.shape[:2]) != size:
-            raise UsageError(
-                f"{path}: is {img.shape[0]}x{img.shape[1]} but {paths[0]} is {size[0]}x{size[1]}; the images "
-                "of one camera share a size"
-            )
-        size = (int(img.shape[0]), int(img.shape[1]))
-        if len(images) < args.pictures:
-            images[path] = img
-    if args.image_size is not None:
-        want = (int(args.image_size[0]), int(args.image_size[1]))
-        if size is not None and want != size:
-            raise UsageError(f"--image-size: {want[0]} {want[1]} but the images are {size[0]}x{size[1]}")
-        size = want
-    if size is None and cal is not None:
-        size = cal.image_size
-    if size is None:
-        raise UsageError(
-            "--image-size: give the size H W of the images the pixels of --points refer to (or the images)"
-        )
     PA.check_points_inside(people.feet, people.lines, size, source, "feet")
 
     warnings: list[str] = []
-    extra = []
     calibration_used = cal
     if cal is not None:
-        cam = _calibration_camera(cal, size, "the image" if paths else "--image-size")
+        cam = _calibration_camera(cal, size, "the image" if images or args.images else "--image-size")
         pose = P.PoseUncertainty.from_calibration(cal)
         how = f"camera from {Path(args.calibration).name} ({cal.method})"
         warnings += [f"{Path(args.calibration).name}: {w}" for w in cal.warnings]
@@ -481,8 +627,7 @@ def _run_points(args: argparse.Namespace) -> int:
     cam = cam.to(torch.float64)
     bev_size = tuple(args.bev_size) if args.bev_size is not None else PA.default_bev_size(size)
     reports, cameras, to_draw, lines = [], [], [], []
-    order = names if paths else people.images
-    for k, name in enumerate(order):
+    for k, name in enumerate(names):
         rows = people.of_image(name)
         res = PA.analyze_points(
             people.feet[rows],
@@ -502,7 +647,7 @@ def _run_points(args: argparse.Namespace) -> int:
         cameras.append(cam)
         lines.append([int(people.lines[rows[i]]) for i in res.rows])
         if len(to_draw) < args.pictures:
-            img = images.get(paths[k]) if paths else None
+            img = images.get(name)
             if img is None:
                 img = np.full((size[0], size[1], 3), 255, dtype=np.uint8)
             item = (img, cam, res.bev_map, res.report)
@@ -513,8 +658,10 @@ def _run_points(args: argparse.Namespace) -> int:
                 )
             )
     uncertainty = P.uncertainties(reports, cameras, pose)
+    if times:
+        extra.append(lambda o: _write_timeseries(o, reports, [times[n] for n in names]))
     header = [
-        "# sdca analyze --points",
+        title,
         "",
         f"{len(reports)} images, {people.n} people from {source.name} ({people.kind}), {how}; "
         f"safe distance {args.safe_distance:g} m. Ground positions are the exact back-projections of the "
@@ -523,9 +670,46 @@ def _run_points(args: argparse.Namespace) -> int:
     return _finish(args, reports, uncertainty, to_draw, header, lines=lines, extra=extra, warnings=warnings)
 
 
+def _write_timeseries(outputs, reports, times) -> None:
+    """``timeseries.csv`` and ``timeseries.png``: compliance and global risk over the video's frames."""
+    import csv
+    import io
+
+    from sdca_models.app import analytics as A
+    from sdca_models.plotting import plt, save_figure
+
+    keys = [f"risk<{k}" for k in A.COMPLIANCE_RULES]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(
+        ["time_s", "image", "num_people", "num_in_violation"]
+        + [f"compliance_risk_lt_{k}" for k in A.COMPLIANCE_RULES]
+        + ["global_risk_per_m2"]
+    )
+    for t, r in zip(times, reports, strict=True):
+        w.writerow(
+            [round(t, 3), r.image, r.num_people, r.num_in_violation]
+            + [round(r.compliance[k], 4) for k in keys]
+            + [round(r.global_risk_per_m2, 6)]
+        )
+    A.write_text(outputs.path("timeseries.csv"), buf.getvalue())
+    P = plt()
+    fig, (ax1, ax2) = P.subplots(2, 1, figsize=(8, 5), sharex=True)
+    for k in keys:
+        ax1.plot(times, [100 * r.compliance[k] for r in reports], marker=".", label=f"comply with {k}")
+    ax1.set_ylabel("% of people")
+    ax1.set_ylim(-5, 105)
+    ax1.legend(fontsize=8)
+    ax2.plot(times, [r.global_risk_per_m2 for r in reports], marker=".", color="tab:red")
+    ax2.set_ylabel("global risk (1/m²)")
+    ax2.set_xlabel("time (s)")
+    ax1.set_title(f"{len(reports)} frames", fontsize=9)
+    save_figure(fig, outputs.path("timeseries.png"))
+
+
 def _run(args: argparse.Namespace) -> int:
     _check_args(args)
-    if args.points is not None:
+    if args.points is not None or args.detector is not None:
         return _run_points(args)
     return _run_model(args)
 
@@ -536,6 +720,8 @@ examples:
   sdca analyze --points people.csv --height 6 --pitch 30 --image-size 1536 2048 --out analysis
   sdca analyze --points boxes.csv --self-calibrate frame1.jpg frame2.jpg --out analysis
   sdca analyze --points people.csv --calibration calib.json --out analysis
+  sdca analyze frame1.jpg frame2.jpg --detector hog --out analysis
+  sdca analyze clip.mp4 --every 2 --detector hog --calibration calib.json --out analysis
 
 people.csv is image,u,v (feet pixels), image,x1,y1,x2,y2[,score] (person boxes) or
 image,head_u,head_v,feet_u,feet_v; see docs/application.md.
@@ -552,13 +738,30 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog=EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("images", nargs="*", help="image files (PNG, JPEG, ...); optional with --points")
+    p.add_argument(
+        "images",
+        nargs="*",
+        help="image files (PNG, JPEG, ...), optional with --points; or one video with --every",
+    )
     p.add_argument("--checkpoint", help="a BEV-Net checkpoint written by sdca train")
     p.add_argument(
         "--points",
         metavar="PEOPLE.csv",
         help="your own detections: image,u,v (feet) or image,x1,y1,x2,y2[,score] (boxes) or "
         "image,head_u,head_v,feet_u,feet_v; no model is run",
+    )
+    p.add_argument(
+        "--detector",
+        choices=["hog"],
+        help="detect people with OpenCV's HOG detector (the [detect] extra), then as --points boxes; "
+        "self-calibrates when no pose is given",
+    )
+    p.add_argument(
+        "--every",
+        type=float,
+        metavar="SECONDS",
+        help="the input is a video: analyse a frame every SECONDS (the [video] extra), with one calibration "
+        "for all frames, and write timeseries.csv/.png",
     )
     p.add_argument(
         "--calibration", metavar="CALIB.json", help="camera pose and intrinsics from sdca calibrate's file"
