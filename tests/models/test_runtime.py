@@ -178,8 +178,7 @@ _RUN = textwrap.dedent(
 )
 
 
-@pytest.mark.slow
-@pytest.mark.isolated
+@pytest.mark.slow  # not isolated: the training runs in its own subprocess already
 def test_channels_last_training_on_the_avx2_path_completes(tiny_data, tmp_path):
     env = dict(os.environ, ONEDNN_MAX_CPU_ISA="AVX2", ATEN_CPU_CAPABILITY="avx2", LIBC_FATAL_STDERR_="1")
     proc = subprocess.run(
