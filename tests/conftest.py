@@ -224,7 +224,10 @@ def _run_children(config, items) -> dict[str, list]:
             started, finished = [], set()
             lines = records.read_text(encoding="utf-8").splitlines() if records.exists() else []
             for line in lines:
-                rec = json.loads(line)
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:  # the child died in the middle of writing this line
+                    continue
                 if rec["event"] == "start":
                     started.append(rec["nodeid"])
                 else:
