@@ -20,6 +20,9 @@ import sdca_geom as g
 from sdca_models.app import analytics as A
 from sdca_models.app import points_analysis as PA
 from sdca_models.app.cli import main
+from tests.models import test_app_commands as _commands
+
+tiny_checkpoint = _commands.tiny_checkpoint  # the untrained bevnet-tiny checkpoint fixture
 
 F64 = torch.float64
 SIZE = (480, 640)
@@ -606,3 +609,29 @@ class TestVideo:
         last = [p for p in pairs if p["image"] == ts[2]["image"] and (int(p["i"]), int(p["j"])) == (0, 1)]
         assert len(last) == 1 and float(last[0]["distance_m"]) == pytest.approx(1.0, rel=3e-3)
         assert (out / "timeseries.png").is_file()
+
+
+class TestModelWithCalibration:
+    def test_the_model_takes_the_calibrated_pose(self, tmp_path, tiny_checkpoint, capsys):
+        from skimage import io
+
+        calib = _calibration_file(
+            tmp_path / "c.json", 5.5, math.radians(33.0), [[0.01, 0], [0, 1e-4]], (96, 128)
+        )
+        png = tmp_path / "cam.png"  # the camera's image at twice the calibration's resolution
+        io.imsave(png, np.random.default_rng(0).integers(0, 255, (192, 256, 3), dtype=np.uint8))
+        out = tmp_path / "o"
+        argv = ["analyze", str(png), "--checkpoint", str(tiny_checkpoint), "--calibration", str(calib)]
+        assert main([*argv, "--size", "96", "128", "--out", str(out), "--quiet", "--pictures", "0"]) == 0
+        (rep,) = json.loads((out / "images.json").read_text())
+        assert rep["camera_height_m"] == pytest.approx(5.5) and rep["camera_pitch_deg"] == pytest.approx(33.0)
+        assert "c.json" in (out / "report.md").read_text()
+        header = (out / "pairs.csv").read_text().splitlines()[0]
+        assert header == "image,i,j,distance_m,distance_sd_m,p_closer"
+        other = tmp_path / "square.png"
+        io.imsave(other, np.zeros((128, 128, 3), np.uint8), check_contrast=False)
+        argv[1] = str(other)
+        _usage_error(
+            capsys, [*argv, "--size", "96", "128", "--out", str(tmp_path / "o2"), "--quiet"], "another shape"
+        )
+        assert not (tmp_path / "o2").exists()
