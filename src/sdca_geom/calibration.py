@@ -3,7 +3,7 @@ r"""Camera calibration from image evidence: head/feet pairs of people, or points
 The pose of a :class:`~sdca_geom.GroundCamera` (height ``h`` in metres, pitch ``θ`` in radians below
 the horizon) is fitted to image points with the geometry core's own projections
 (:func:`~sdca_geom.image_to_world`, :func:`~sdca_geom.world_to_image`, supplement eq. (S6) and its
-inverse) and their exact derivatives (forward-mode automatic differentiation through those functions).
+inverse) and their exact derivatives (automatic differentiation through those functions).
 Everything is computed in float64. Method, decisions and real-data figures: ``docs/calibration.md``.
 
 * :func:`calibrate_head_feet` — people as calibration targets. A person whose feet are at pixel ``q``
@@ -13,7 +13,8 @@ Everything is computed in float64. Method, decisions and real-data figures: ``do
   ``σ² I + τ² g gᵀ`` (``σ``: the robust pixel scale of the fit; ``τ``: the prior spread of head heights,
   ``g = ∂ head / ∂ head_height``). The pairs determine ``θ`` and ``h / head_height`` only (scaling ``h``
   and ``head_height`` together leaves every predicted head unchanged), so the absolute height is as good
-  as the assumed head height.
+  as the assumed head height. The covariance is cluster-robust (images as clusters when ``groups`` are
+  given), so errors shared by the people of one image do not make it optimistic.
 * :func:`calibrate_ground_points` — four or more ground points with metric coordinates in any planar
   frame (a floor plan: its origin, rotation and handedness are free). A plane homography, decomposed
   with the intrinsics, then refined in pixels; exact without noise.
@@ -69,6 +70,9 @@ _SIGMA_MIN = 0.1
 _Z_BAD = 400.0
 #: Pairs below which a warning says the pitch of one image scatters by degrees.
 FEW_PAIRS = 10
+#: Clusters (images, or pairs without ``groups``) from which the cluster-robust covariance is used;
+#: below, the model-based one alone (a jackknife over fewer clusters has too few degrees of freedom).
+MIN_CLUSTERS = 5
 
 
 @dataclass(frozen=True)
@@ -466,8 +470,35 @@ def _lm_head_feet(head, feet, use, logh, th, hh, tau, K, iters: int):
     return logh, th
 
 
-def _finish_head_feet(head, feet, use, logh, th, hh, tau, K):
-    """Covariance, residual scale, inliers and warnings at the final pose (per camera)."""
+def _group_ids(groups: object, B: int, N: int) -> Tensor:
+    """``(B, N)`` cluster labels (any integers, or one sequence of hashable labels when ``B = 1``) →
+    dense non-negative ids per camera."""
+    try:
+        t = torch.as_tensor(groups)
+    except (TypeError, ValueError, RuntimeError):
+        labels = list(groups) if isinstance(groups, Sequence) and not isinstance(groups, str) else None
+        if labels is None or len(labels) != N:
+            raise ValueError(f"groups: expected {N} image labels, one per pair, got {groups!r:.60}") from None
+        index: dict = {}
+        t = torch.tensor([index.setdefault(x, len(index)) for x in labels])
+    if t.dim() == 1 and B == 1:
+        t = t[None]
+    if tuple(t.shape) != (B, N) or t.dtype.is_floating_point or t.dtype == torch.bool or t.is_complex():
+        raise ValueError(
+            f"groups: expected integer image labels of shape {(B, N) if B > 1 else (N,)}, got "
+            f"{tuple(t.shape)} {t.dtype}"
+        )
+    return torch.unique(t.long(), return_inverse=True)[1].reshape(B, N)
+
+
+def _finish_head_feet(head, feet, use, logh, th, hh, tau, K, groups=None):
+    """Covariances, residual scale, inliers and conditioning at the final pose (per camera).
+
+    Returns ``h, θ, cov_model, cov_robust, n_clusters, σ, inliers, ok, rms, cond``: the model-based
+    covariance (inverse information of the inliers, independent pairs with the whitened error model)
+    and the cluster-robust one (:func:`_cluster_covariance`, clusters = ``groups`` or single pairs), both
+    of ``(h, θ)``.
+    """
     p, ok, t_l, t_t, g = _predict_with_tangents(feet, logh, th, hh, K)
     r = p - head
     good = use & ok
@@ -476,23 +507,94 @@ def _finish_head_feet(head, feet, use, logh, th, hh, tau, K):
     z = _whitened_chi2(par, perp, g2, sigma, tau)
     inl = good & (z <= _CHI2_99)
     s_par = torch.sqrt(sigma[:, None] ** 2 + tau * tau * g2)
+    s_perp = sigma[:, None].expand_as(s_par)
     J = []
     for t in (t_l, t_t):
         a, b, _ = _split(t, g)
-        J.append(torch.stack([a / s_par, b / sigma[:, None].expand_as(s_par)], -1))
-    J = torch.stack(J, -1) * inl[..., None, None].to(_F64)
-    A = torch.einsum("bnkp,bnkq->bpq", J, J)
+        J.append(torch.stack([a / s_par, b / s_perp], -1))
+    J = torch.stack(J, -1)  # (B, N, 2, 2): pair, whitened component, parameter (log h, θ)
+    Ji = J * inl[..., None, None].to(_F64)
+    A = torch.einsum("bnkp,bnkq->bpq", Ji, Ji)
     h = logh.exp()
     # Gauss–Newton information of the inliers in (log h, θ) → covariance of (h, θ).
     Dt = torch.zeros(h.shape[0], 2, 2, dtype=_F64)
     Dt[:, 0, 0], Dt[:, 1, 1] = h, 1.0
     cond = torch.linalg.cond(A)
-    cov_lt = torch.linalg.pinv(A)
-    cov = Dt @ cov_lt @ Dt
+    cov_model = Dt @ torch.linalg.pinv(A) @ Dt
+    rw = torch.stack([par / s_par, perp / s_perp], -1)  # whitened residuals (B, N, 2)
+    cov_rob, n_cl = _cluster_covariance(J, rw, good, groups)
+    cov_rob = Dt @ cov_rob @ Dt
     rms = torch.sqrt(
         torch.where(inl, (r * r).sum(-1), torch.zeros_like(z)).sum(-1) / inl.sum(-1).clamp_min(1)
     )
-    return h, th, cov, sigma, inl, ok, rms, cond
+    return h, th, cov_model, cov_rob, n_cl, sigma, inl, ok, rms, cond
+
+
+def _cluster_covariance(J: Tensor, rw: Tensor, good: Tensor, groups: Tensor | None) -> tuple[Tensor, Tensor]:
+    r"""Cluster-robust (sandwich) covariance of the soft-L1 fit in ``(log h, θ)``: ``(B, 2, 2)``, and the
+    number of clusters ``(B,)``.
+
+    The fit solves ``Σ_i J_iᵀ ψ_i = 0`` with ``ψ_i = w_i r̃_i`` (soft-L1 influence of the whitened residual
+    ``r̃_i``, ``w_i = (1 + z_i / c²)^{-1/2}``); its exact per-pair curvature is
+    ``H_i = w_i I − w_i³ r̃_i r̃_iᵀ / c²`` (positive definite). The covariance is the leave-one-cluster-out
+    jackknife of the estimate, one Newton step per cluster,
+    ``d_c = (B − B_c)⁻¹ S_c`` with ``B = Σ_i J_iᵀ H_i J_i``, ``B_c`` and ``S_c = Σ_{i∈c} J_iᵀ ψ_i`` the
+    cluster's share, ``cov = (G − 1)/G Σ_c (d_c − d̄)(d_c − d̄)ᵀ`` — for least squares this is exactly the
+    CR3 small-sample variant of the cluster sandwich ``B⁻¹ (Σ_c S_c S_cᵀ) B⁻¹`` (Bell & McCaffrey 2002),
+    which is conservative where the plain sandwich is optimistic with few clusters. Residuals correlated
+    within a cluster (shared annotation offsets, a camera that moves between images) and heavy tails both
+    enter through the observed ``S_c``, not through a model. ``groups`` ``(B, N)`` int: the cluster of each
+    pair (None: every pair its own cluster, the heteroskedasticity-robust case).
+    """
+    B, N = good.shape
+    c2 = _SOFT_C2
+    z = (rw * rw).sum(-1)
+    w = torch.rsqrt(1.0 + z / c2) * good.to(_F64)
+    psi = w[..., None] * rw
+    eye = torch.eye(2, dtype=_F64)
+    Hp = w[..., None, None] * eye - (w**3 / c2)[..., None, None] * rw[..., :, None] * rw[..., None, :]
+    score = torch.einsum("bnkp,bnk->bnp", J, psi)  # (B, N, 2)
+    bread = torch.einsum("bnkp,bnkl,bnlq->bnpq", J, Hp, J)  # (B, N, 2, 2)
+    if groups is None:
+        gid = torch.arange(N).expand(B, N)
+    else:
+        gid = torch.as_tensor(groups, dtype=torch.long).expand(B, N)
+    # Cluster sums by index; a camera's clusters are the labels its used pairs carry (``present``).
+    G = int(gid.max()) + 1 if gid.numel() else 1
+    flat = (torch.arange(B)[:, None] * G + gid).reshape(-1)
+    S = torch.zeros(B * G, 2, dtype=_F64).index_add_(0, flat, score.reshape(-1, 2)).reshape(B, G, 2)
+    Bc = torch.zeros(B * G, 2, 2, dtype=_F64).index_add_(0, flat, bread.reshape(-1, 2, 2)).reshape(B, G, 2, 2)
+    cnt = torch.zeros(B * G, dtype=_F64).index_add_(0, flat, good.reshape(-1).to(_F64)).reshape(B, G)
+    present = cnt > 0
+    n_cl = present.sum(-1)
+    Btot = Bc.sum(1)
+    # Leave-one-cluster-out Newton steps; a cluster without whose pairs the pose is not determined
+    # (singular remainder) falls back to the full curvature (the plain sandwich's term).
+    rest = Btot[:, None] - Bc
+    ok = (torch.linalg.det(rest) > 1e-9 * torch.linalg.det(Btot)[:, None].abs()) & present
+    rest = torch.where(ok[..., None, None], rest, Btot[:, None].expand_as(rest))
+    d = torch.linalg.solve(rest, S.unsqueeze(-1)).squeeze(-1) * present[..., None].to(_F64)
+    Gf = n_cl.to(_F64).clamp_min(1.0)
+    dbar = d.sum(1) / Gf[:, None]
+    dc = (d - dbar[:, None]) * present[..., None].to(_F64)
+    cov = torch.einsum("bgp,bgq->bpq", dc, dc) * ((Gf - 1.0) / Gf)[:, None, None]
+    return cov, n_cl
+
+
+def _at_least(cov: Tensor, floor: Tensor) -> Tensor:
+    """The smallest ``C ⪰ floor`` along ``cov``'s directions: ``cov``'s eigenvalues in ``floor``'s whitened
+    frame clamped below at 1 (``(B, 2, 2)``). No direction of ``(h, θ)``, hence no distance, gets a
+    smaller variance than under ``floor``."""
+    e, V = torch.linalg.eigh(floor)
+    e = e.clamp_min(1e-300)
+    R = V * e.sqrt()[:, None, :]  # floor = R Rᵀ
+    Ri = (V / e.sqrt()[:, None, :]).transpose(-1, -2)  # R⁻¹
+    m = Ri @ cov @ Ri.transpose(-1, -2)
+    m = 0.5 * (m + m.transpose(-1, -2))
+    em, U = torch.linalg.eigh(m)
+    m = U @ torch.diag_embed(em.clamp_min(1.0)) @ U.transpose(-1, -2)
+    out = R @ m @ R.transpose(-1, -2)
+    return 0.5 * (out + out.transpose(-1, -2))
 
 
 def _warn_pose(h: float, th: float, sd_h: float, sd_t: float, cond: float) -> list[str]:
@@ -528,6 +630,7 @@ def calibrate_head_feet_batch(
     head_height: float = 1.75,
     head_height_sd: float = 0.07,
     valid: Tensor | None = None,
+    groups: Tensor | None = None,
     n_starts: int = 3,
     iters: int = 25,
 ) -> list[Calibration]:
@@ -538,6 +641,7 @@ def calibrate_head_feet_batch(
             in ``valid``.
         fu, fv, uc, vc: numbers or ``(B,)`` intrinsics, pixels.
         valid: ``(B, N)`` bool, the pairs to use (default all).
+        groups: ``(B, N)`` integer image labels of the pairs (see :func:`calibrate_head_feet`).
         Others: as :func:`calibrate_head_feet`.
 
     Returns:
@@ -575,6 +679,7 @@ def calibrate_head_feet_batch(
     head_c = torch.where(use[..., None], head, centre)
     feet_c = torch.where(use[..., None], feet, below)
     hh, tau = float(head_height), float(tau)
+    gid = None if groups is None else _group_ids(groups, B, N)
 
     S = max(1, int(n_starts))
     l0, t0 = _grid_starts(head_c, feet_c, use, hh, K, S)  # (B, S)
@@ -586,12 +691,23 @@ def calibrate_head_feet_batch(
     best = score.argmin(-1)
     pick = torch.arange(B) * S + best
     logh, th = lS[pick], tS[pick]
-    h, th, cov, sigma, inl, ok, rms, cond = _finish_head_feet(head_c, feet_c, use, logh, th, hh, tau, K)
+    h, th, cov_m, cov_r, n_cl, sigma, inl, ok, rms, cond = _finish_head_feet(
+        head_c, feet_c, use, logh, th, hh, tau, K, gid
+    )
+    robust = n_cl >= MIN_CLUSTERS
+    cov = torch.where(robust[:, None, None], _at_least(cov_r, cov_m), cov_m)
+    cov = torch.where(torch.isfinite(cov).all(-1).all(-1)[:, None, None], cov, cov_m)
 
     out = []
     for b in range(B):
         hb, tb = float(h[b]), float(th[b])
         cb = cov[b]
+        nc = int(n_cl[b])
+        unit = "images" if groups is not None else "pairs"
+        if bool(robust[b]):
+            kind = f"cluster-robust ({nc} {unit}), at least the model-based"
+        else:
+            kind = "model-based"
         sd_h, sd_t = math.sqrt(max(float(cb[0, 0]), 0.0)), math.sqrt(max(float(cb[1, 1]), 0.0))
         warns = []
         nb, nv = int(n_use[b]), int(valid[b].sum())
@@ -602,6 +718,11 @@ def calibrate_head_feet_batch(
         above = int((use[b] & ~ok[b]).sum())
         if above:
             warns.append(f"{above} pairs have their feet above the fitted horizon (no ground point)")
+        if groups is not None and not bool(robust[b]):
+            warns.append(
+                f"only {nc} images: the covariance is model-based (independent pairs); errors shared "
+                f"within an image are not measured below {MIN_CLUSTERS} images"
+            )
         warns += _warn_pose(hb, tb, sd_h, sd_t, float(cond[b]))
         out.append(
             Calibration(
@@ -619,7 +740,12 @@ def calibrate_head_feet_batch(
                 inliers=inl[b][valid[b]].clone(),
                 rms_px=float(rms[b]),
                 warnings=tuple(warns),
-                extra={"sigma_px": float(sigma[b])},
+                extra={
+                    "sigma_px": float(sigma[b]),
+                    "covariance": kind,
+                    "model_height_sd_m": math.sqrt(max(float(cov_m[b, 0, 0]), 0.0)),
+                    "model_pitch_sd_deg": math.degrees(math.sqrt(max(float(cov_m[b, 1, 1]), 0.0))),
+                },
             )
         )
     return out
@@ -636,6 +762,7 @@ def calibrate_head_feet(
     head_height: float = 1.75,
     head_height_sd: float = 0.07,
     valid: Tensor | None = None,
+    groups: Sequence | Tensor | None = None,
     n_starts: int = 3,
     iters: int = 25,
 ) -> Calibration:
@@ -646,8 +773,15 @@ def calibrate_head_feet(
     the soft-L1 cost of the whitened pixel residuals (per-pair error model ``σ² I + τ² g gᵀ``, ``τ =
     head_height_sd``, ``σ`` the robust pixel scale re-estimated at every step) by Levenberg–Marquardt in
     ``(log h, θ)`` from the best few cells of a coarse grid over the bounds (height 0.5–100 m, pitch
-    (0°, 90°]). The covariance is the inverse Gauss–Newton information of the inlier pairs under that
-    error model, so it carries both the pixel noise and the spread of head heights.
+    (0°, 90°]). The model-based covariance is the inverse Gauss–Newton information of the inlier pairs
+    under that error model (pixel noise and the spread of head heights, pairs independent). Real
+    annotations are not independent: the people of one image share its annotator's habits and, for a
+    "fixed" camera that moves slightly, its pose. The reported covariance is therefore cluster-robust:
+    the leave-one-cluster-out jackknife of the fit (CR3 sandwich), clusters = ``groups`` (the images) or,
+    without ``groups``, single pairs (robust to heavy-tailed and uneven pixel noise), never smaller than
+    the model-based one in any direction; with fewer than :data:`MIN_CLUSTERS` clusters the model-based
+    one alone (warned about when ``groups`` are given). ``extra`` says which (``"covariance"``) and keeps
+    the model-based sds (``"model_height_sd_m"``, ``"model_pitch_sd_deg"``).
 
     Only ``θ`` and ``h / head_height`` are determined by the pairs: the absolute height is as good as the
     assumed ``head_height`` (its covariance does not include an error of the population's mean head
@@ -660,6 +794,9 @@ def calibrate_head_feet(
         head_height_sd: prior spread of people's head heights, metres (0.07 by default).
         valid: ``(N,)`` bool, pairs to use (default all). Pairs with the head not above the feet or
             non-finite coordinates are skipped with a warning.
+        groups: ``(N,)`` the image of each pair (integers or any hashable labels) when the pairs pool
+            several images of one camera: the covariance then treats each image as one cluster of
+            possibly correlated errors. None: the pairs are independent (one image, or unknown).
         n_starts: local fits started from distinct grid cells.
         iters: Levenberg–Marquardt iterations per start.
 
@@ -682,6 +819,7 @@ def calibrate_head_feet(
         head_height=head_height,
         head_height_sd=head_height_sd,
         valid=v,
+        groups=groups,
         n_starts=n_starts,
         iters=iters,
     )

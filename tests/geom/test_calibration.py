@@ -21,6 +21,16 @@ FU, FV = g.focal_from_fov(W, 57.7), g.focal_from_fov(H, 44.6)
 UC, VC = W / 2, H / 2
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """The fits are many small batched ops: intra-op threads only add overhead (about 10x on the shared
+    2-core CI machine under load), so this module runs single-threaded."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def project(x, y, z, h, th, fu=FU, fv=FV, uc=UC, vc=VC):
     """World points ``(x, y, z)`` → pixels ``(u, v)`` (numpy reference)."""
     X = -y
@@ -87,6 +97,113 @@ def test_reported_sd_is_honest(forty_cameras):
     for z in (zh, zt):
         assert 0.5 <= robust_sd(z) <= 2.0, robust_sd(z)
         assert abs(np.median(z)) < 0.6
+
+
+def correlated_cameras(rng, B, G, n, jitter_deg=2.0, jitter_logh=0.05, offset_sd=0.08, px=0.7, nu=3):
+    """``B`` cameras, each seen in ``G`` images of ``n`` people, with errors shared within an image.
+
+    Per image: the camera's pose jitters (pitch sd ``jitter_deg``, log-height sd ``jitter_logh``: a
+    "fixed" camera that moves) and the annotator's heads sit ``offset_sd`` metres higher or lower for all
+    its people; per person: head heights ±7 cm and Student-t (``nu``) pixel noise of scale ``px``.
+    Returns the cameras' base poses ``(B,)``, head and feet ``(B, G n, 2)`` and image ids ``(B, G n)``.
+    Vectorised over everything (the numpy reference projection broadcasts).
+    """
+    hs = rng.uniform(2.2, 16.0, B)
+    ths = np.radians(rng.uniform(10.0, 65.0, B))
+    th_i = (ths[:, None] + np.radians(jitter_deg) * rng.standard_normal((B, G)))[..., None]
+    h_i = (hs[:, None] * np.exp(jitter_logh * rng.standard_normal((B, G))))[..., None]
+    hh = 1.75 + offset_sd * rng.standard_normal((B, G, 1)) + 0.07 * rng.standard_normal((B, G, n))
+    v0 = np.maximum(VC - FV * np.tan(th_i) + 0.1 * H, 0.0)
+    u = rng.uniform(0, W - 1, (B, G, n))
+    v = v0 + (H - 1 - v0) * rng.uniform(0, 1, (B, G, n))
+    gx = ground_of(u, v, h_i, th_i)
+    feet = project(gx[..., 0], gx[..., 1], 0.0, h_i, th_i) + px * rng.standard_t(nu, (B, G, n, 2))
+    head = project(gx[..., 0], gx[..., 1], hh, h_i, th_i) + px * rng.standard_t(nu, (B, G, n, 2))
+    images = np.broadcast_to(np.arange(G)[None, :, None], (B, G, n)).reshape(B, G * n)
+    return hs, ths, head.reshape(B, G * n, 2), feet.reshape(B, G * n, 2), images
+
+
+@pytest.mark.slow
+def test_cluster_robust_sd_is_honest_when_errors_are_shared_within_images():
+    # 40 cameras x 10 images x 15 people, errors correlated within each image and heavy-tailed. The
+    # pooled estimate's z-scores against the base pose must have a robust spread in [0.5, 2] under the
+    # reported (image-clustered) sd; the model-based sd of independent pairs (the covariance before
+    # `groups`, kept in `extra`) fails on the same fits (on 6 seeds: 2.1-3.7 against 0.7-1.3).
+    hs, ths, head, feet, images = correlated_cameras(np.random.default_rng(11), 40, 10, 15)
+    fits = g.calibrate_head_feet_batch(
+        torch.tensor(head), torch.tensor(feet), FU, FV, UC, VC, groups=torch.tensor(images), n_starts=1
+    )
+    assert all(c.extra["covariance"].startswith("cluster-robust (10 images)") for c in fits)
+    est_h = np.array([c.height for c in fits])
+    est_t = np.array([c.pitch for c in fits])
+    new_h = robust_sd((est_h - hs) / np.array([c.height_sd for c in fits]))
+    new_t = robust_sd((est_t - ths) / np.array([c.pitch_sd for c in fits]))
+    old_h = robust_sd((est_h - hs) / np.array([c.extra["model_height_sd_m"] for c in fits]))
+    old_t = robust_sd(np.degrees(est_t - ths) / np.array([c.extra["model_pitch_sd_deg"] for c in fits]))
+    assert 0.5 <= new_h <= 2.0 and 0.5 <= new_t <= 2.0, (new_h, new_t)
+    assert old_h > 2.0 and old_t > 2.0, (old_h, old_t)
+
+
+def test_cluster_covariance_is_the_jackknife_of_the_fit():
+    # Linear least squares (tiny whitened residuals: soft-L1 weights 1 to 1e-9) with clusters: the
+    # covariance must equal the exact leave-one-cluster-out jackknife of the solution, computed by refits
+    # with numpy: (G - 1)/G sum_c (b_-c - mean)(b_-c - mean)^T.
+    from sdca_geom.calibration import _cluster_covariance
+
+    rng = np.random.default_rng(0)
+    N, G = 30, 6
+    X = rng.standard_normal((N, 2, 2))  # pair, component, parameter
+    e = 1e-4 * rng.standard_normal((N, 2))
+    grp = rng.integers(0, G, N)
+    grp[:G] = np.arange(G)
+    beta = np.linalg.lstsq(X.reshape(-1, 2), e.reshape(-1), rcond=None)[0]
+    r = e - X @ beta  # residuals at the solution (the fit's gradient is 0 there)
+    loo = []
+    for c in range(G):
+        k = grp != c
+        loo.append(np.linalg.lstsq(X[k].reshape(-1, 2), e[k].reshape(-1), rcond=None)[0])
+    loo = np.array(loo)
+    want = (G - 1) / G * (loo - loo.mean(0)).T @ (loo - loo.mean(0))
+    J = torch.tensor(-X)[None]  # d residual / d parameter
+    got, n_cl = _cluster_covariance(
+        J, torch.tensor(r)[None], torch.ones(1, N, dtype=torch.bool), torch.tensor(grp)
+    )
+    assert int(n_cl[0]) == G
+    np.testing.assert_allclose(got[0].numpy(), want, rtol=1e-6)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(-3.0, 3.0), min_size=8, max_size=8))
+def test_robust_covariance_is_never_below_the_model_based(x):
+    from sdca_geom.calibration import _at_least
+
+    a = np.array(x[:4]).reshape(2, 2)
+    b = np.array(x[4:]).reshape(2, 2)
+    cov = a @ a.T + 1e-3 * np.eye(2)
+    floor = b @ b.T + 1e-3 * np.eye(2)
+    out = _at_least(torch.tensor(cov)[None], torch.tensor(floor)[None])[0].numpy()
+    for other in (cov, floor):  # out - other is positive semi-definite
+        assert np.linalg.eigvalsh(out - other).min() >= -1e-9 * np.abs(out).max()
+
+
+def test_groups_labels_and_their_checks():
+    _, _, head, feet, images = correlated_cameras(np.random.default_rng(5), 1, 6, 8)
+    hd, ft = torch.tensor(head[0]), torch.tensor(feet[0])
+    a = g.calibrate_head_feet(hd, ft, FU, FV, UC, VC, groups=images[0])
+    b = g.calibrate_head_feet(hd, ft, FU, FV, UC, VC, groups=[f"img{i}.jpg" for i in images[0]])
+    torch.testing.assert_close(a.covariance, b.covariance)
+    assert a.extra["covariance"].startswith("cluster-robust (6 images)")
+    # The robust sd is never below the model-based one (the floor), and the pose does not depend on it.
+    plain = g.calibrate_head_feet(hd, ft, FU, FV, UC, VC)
+    assert plain.height == a.height and plain.pitch == a.pitch
+    assert a.height_sd >= a.extra["model_height_sd_m"] * (1 - 1e-12)
+    few = g.calibrate_head_feet(hd, ft, FU, FV, UC, VC, groups=images[0] % 3)
+    assert few.extra["covariance"] == "model-based"
+    assert any("only 3 images" in w for w in few.warnings)
+    with pytest.raises(ValueError, match="groups"):
+        g.calibrate_head_feet(hd, ft, FU, FV, UC, VC, groups=images[0][:5])
+    with pytest.raises(ValueError, match="groups"):
+        g.calibrate_head_feet(hd, ft, FU, FV, UC, VC, groups=np.zeros(len(hd)) + 0.5)
 
 
 def test_batch_agrees_with_single_fits(forty_cameras):
