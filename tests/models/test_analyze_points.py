@@ -23,6 +23,7 @@ from sdca_models.app.cli import main
 from tests.models import test_app_commands as _commands
 
 tiny_checkpoint = _commands.tiny_checkpoint  # the untrained bevnet-tiny checkpoint fixture
+demo_run = _commands.demo_run  # a small sdca demo run (the synthetic scenes' true poses)
 
 F64 = torch.float64
 SIZE = (480, 640)
@@ -635,3 +636,47 @@ class TestModelWithCalibration:
             capsys, [*argv, "--size", "96", "128", "--out", str(tmp_path / "o2"), "--quiet"], "another shape"
         )
         assert not (tmp_path / "o2").exists()
+
+
+class TestPairsCsvOfEveryAnalysis:
+    def test_the_demo_with_the_true_pose_writes_sd_0_and_p_1(self, demo_run):
+        reps = json.loads((demo_run / "images.json").read_text())
+        rows = _read_csv(demo_run / "pairs.csv")
+        assert list(rows[0]) == ["image", "i", "j", "distance_m", "distance_sd_m", "p_closer"]
+        want = {(r["image"], p["i"], p["j"]): p["distance_m"] for r in reps for p in r["violating_pairs"]}
+        assert len(rows) == sum(r["num_violating_pairs"] for r in reps) > 0
+        for row in rows:
+            assert float(row["distance_m"]) == pytest.approx(
+                want[(row["image"], int(row["i"]), int(row["j"]))], abs=1e-4
+            )
+            assert float(row["distance_sd_m"]) == 0.0 and float(row["p_closer"]) == 1.0
+
+    def test_a_pose_of_unknown_uncertainty_leaves_the_columns_empty(self):
+        from sdca_models.app.pairs import UNKNOWN, PairUncertainty, pair_uncertainty
+
+        cam = g.GroundCamera.from_fov(6.0, 0.8, (384, 512))
+        xc = float(cam.bev_center()[0, 0])
+        world = torch.tensor([[xc, 0.0], [xc + 1.0, 0.0]], dtype=F64)
+        (rep,), _ = A.analyze_world_points([world], cam, (384, 512), names=["x"])
+        u = pair_uncertainty(rep, cam, UNKNOWN)
+        assert u == PairUncertainty(None, None)
+        assert A.pairs_csv([rep], [u]).splitlines()[1] == "x,0,1,1.0,,"
+        assert A.pairs_csv([rep]).splitlines()[1] == "x,0,1,1.0,0.0,1.0"  # default: a known pose
+
+    def test_the_demo_with_a_predicted_pose_leaves_the_columns_empty(
+        self, tmp_path, tiny_checkpoint, monkeypatch
+    ):
+        def two_close_people(bev, cam, names=None, **kw):  # the untrained model finds nobody
+            c = cam.to(F64)
+            xc = float(c.bev_center()[0, 0])
+            world = torch.tensor([[xc, 0.0], [xc + 1.0, 0.0]], dtype=F64)
+            return A.analyze_world_points([world], c, tuple(bev.shape[-2:]), names=names)[0]
+
+        monkeypatch.setattr(A, "analyze_bev_maps", two_close_people)
+        out = tmp_path / "d"
+        argv = ["demo", "--out", str(out), "--scenes", "1", "--images-per-scene", "1", "--image-height", "96"]
+        argv += ["--image-width", "128", "--pictures", "0", "--no-eval", "--quiet", "--checkpoint"]
+        assert main([*argv, str(tiny_checkpoint), "--predicted-pose"]) == 0
+        rows = _read_csv(out / "pairs.csv")
+        assert len(rows) == 1
+        assert all(r["distance_sd_m"] == "" and r["p_closer"] == "" for r in rows)

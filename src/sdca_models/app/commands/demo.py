@@ -96,6 +96,7 @@ def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from sdca_models.app import analytics as A
+    from sdca_models.app.pairs import PairUncertainty
     from sdca_models.data import CityUHKBEV, camera_from_batch, collate_sdca
     from sdca_models.data.synthetic import SynthConfig, generate_dataset
 
@@ -157,7 +158,7 @@ def _run(args: argparse.Namespace) -> int:
             if args.predicted_pose:
                 # The BEV grid the model was trained on is the true camera's; with the predicted pose the
                 # metres follow what the network believes, as they must on images without a known pose.
-                cam = cam.with_pose(pred["height"].double(), pred["pitch"].double())
+                cam = cam.to(torch.float64).with_pose(pred["height"].double(), pred["pitch"].double())
             (rep,) = A.analyze_bev_maps(bev, cam, names=[names[i]])
         reports.append(rep)
         if len(pictures) < args.pictures:
@@ -171,7 +172,9 @@ def _run(args: argparse.Namespace) -> int:
     A.write_json(out / "summary.json", summary.to_dict())
     A.write_json(out / "images.json", [r.to_dict() for r in reports])
     A.write_text(out / "people.csv", A.people_csv(reports))
-    A.write_text(out / "pairs.csv", A.pairs_csv(reports))
+    # The true pose is known exactly (sd 0); a predicted one has no known uncertainty (empty sd, p_closer).
+    unknown = [PairUncertainty(None, None)] * len(reports) if args.predicted_pose else None
+    A.write_text(out / "pairs.csv", A.pairs_csv(reports, unknown))
     hist = A.save_risk_histogram(summary, out / "risk_histogram.png")
 
     # 3. the evaluation protocol on the same images (Table 1 columns)
