@@ -135,6 +135,7 @@ COMMANDS = [
     "model_info",
     "bench",
     "calibrate",
+    "study",
 ]
 
 

@@ -1,0 +1,163 @@
+"""``sdca study``: the Table 1 study on tiny synthetic data — it completes, resumes without retraining,
+writes exactly the JSON schema and one table row per (name, protocol), and refuses bad input (exit 2)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import pytest
+
+from sdca_models.app.cli import main as cli_main
+from sdca_models.app.study import PROTOCOLS, StudyResult, bevnet_rows, study_json, study_markdown
+from sdca_models.evaluation.baselines import BASELINES
+from sdca_models.network.bevnet import ABLATIONS
+
+ROW_KEYS = {"name", "protocol", "chamfer_m", "dn_pct", "risk_iou_pct", "bev_mse", "global_risk_mse", "images"}
+#: Settings that keep the tiny runs tiny (bevnet-tiny, batches of 2, no loss-curve plots).
+TINY = ["--preset", "bevnet-tiny", "--set", "data.batch_size=2", "--set", "data.val_max_images=2"]
+TINY += ["--set", "log.plot=false", "--pictures", "2", "--quiet"]
+
+
+def _table_rows(md: str, title_start: str) -> list[list[str]]:
+    """The body rows (cells) of the table under the ``## `` heading that starts with ``title_start``."""
+    section = md.split(f"## {title_start}", 1)[1].split("\n## ", 1)[0]
+    lines = [ln for ln in section.splitlines() if ln.startswith("| ")]
+    return [[c.strip() for c in ln.strip("|").split("|")] for ln in lines[1:]]  # without the header
+
+
+class TestOutputs:
+    def test_rows_are_bevnet_and_every_ablation(self):
+        assert bevnet_rows() == ["bevnet"] + [f"bevnet-{a}" for a in ABLATIONS]
+        assert bevnet_rows([]) == ["bevnet"]
+        with pytest.raises(ValueError, match="unknown ablation"):
+            bevnet_rows(["no-such"])
+
+    def test_json_schema_and_markdown_rows(self):
+        rows = [
+            {
+                "name": n,
+                "protocol": p,
+                "chamfer_m": 1.5,
+                "dn_pct": 50.0,
+                "risk_iou_pct": 60.0,
+                "bev_mse": 2e-7,
+                "global_risk_mse": 3e-4,
+                "images": 7,
+            }
+            for p in PROTOCOLS
+            for n in ("cc-oracle", "bevnet")
+        ]
+        result = StudyResult(rows=rows, train_minutes=1.25)
+        data = study_json(result, "machine X", "sdca study ...")
+        assert set(data) == {"rows", "machine", "command", "minutes"} and data["minutes"] == 1.25
+        md = study_markdown(result, "machine X", "sdca study ...", 2.0)
+        for title in ("Mixed", "Scene-disjoint"):
+            body = _table_rows(md, title)
+            assert [r[1] for r in body] == ["cc-oracle", "bevnet"]
+            # ×1e-7, D / D_n, IoU, ×1e-4 written by hand from the row above
+            assert body[1][2:] == ["2.00", "1.50 / 50.0", "60.00", "3.00", "7"]
+        assert "1.25 / 41.7" in md  # the paper's BEV-Net row in the reference block
+
+
+# --------------------------------------------------------------------------------------------------
+# User errors: one line, exit 2 (no training)
+# --------------------------------------------------------------------------------------------------
+
+
+class TestUserErrors:
+    @pytest.mark.parametrize("budget", ["0", "-1", "nan"])
+    def test_budget_must_be_positive(self, tiny_data, tmp_path, capsys, budget):
+        rc = cli_main(["study", "--data", str(tiny_data), "--budget", budget, "--out", str(tmp_path / "s")])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1 and "--budget" in err
+        assert not (tmp_path / "s").exists()
+
+    def test_missing_data_dir(self, tmp_path, capsys):
+        args = ["study", "--data", str(tmp_path / "nope"), "--budget", "1", "--out", str(tmp_path / "s")]
+        rc = cli_main(args)
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1 and "--data" in err and "does not exist" in err
+        assert not (tmp_path / "s").exists()
+
+    def test_resolution_must_match_the_data(self, tiny_data, tmp_path, capsys):
+        args = ["study", "--data", str(tiny_data), "--budget", "1", "--out", str(tmp_path / "s")]
+        rc = cli_main([*args, "--resolution", "96", "128"])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1 and "64x96" in err
+
+    def test_unknown_ablation_and_bad_setting(self, tiny_data, tmp_path, capsys):
+        args = ["study", "--data", str(tiny_data), "--budget", "1", "--out", str(tmp_path / "s")]
+        assert cli_main([*args, "--ablations", "no-such"]) == 2
+        assert "--ablations" in capsys.readouterr().err
+        assert cli_main([*args, "--set", "optim.lr=-1"]) == 2
+        assert "optim.lr" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------
+# The whole study on tiny data (trains: isolated, slow)
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def study_data(tmp_path_factory) -> Path:
+    """4 scenes × 5 images of 64 × 96: every protocol's test part holds an image."""
+    from sdca_models.data.synthetic import SynthConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("studydata")
+    cfg = SynthConfig(
+        image_size=(64, 96), num_scenes=4, images_per_scene=5, people_range=(1, 10), seed=5, compression=None
+    )
+    generate_dataset(root, cfg, workers=1, progress=False)
+    return root
+
+
+@pytest.mark.slow
+@pytest.mark.isolated
+class TestStudy:
+    def test_completes_resumes_and_writes_the_schema(self, study_data, tmp_path, capsys):
+        out = tmp_path / "study"
+        args = ["study", "--data", str(study_data), "--budget", "0.02", "--out", str(out), *TINY]
+        args += ["--ablations", "feet-only"]
+        assert cli_main(args) == 0
+        capsys.readouterr()
+        data = json.loads((out / "study.json").read_text())
+        assert set(data) == {"rows", "machine", "command", "minutes"}
+        assert data["command"].startswith("sdca study --data ") and "--budget 0.02" in data["command"]
+        assert isinstance(data["machine"], str) and data["minutes"] > 0
+        names = [*BASELINES, "bevnet", "bevnet-feet-only"]
+        splits = json.loads((study_data / "splits.json").read_text())
+        for p in PROTOCOLS:
+            rows = [r for r in data["rows"] if r["protocol"] == p]
+            assert [r["name"] for r in rows] == names  # one row per (name, protocol)
+            for r in rows:
+                assert set(r) == ROW_KEYS
+                assert r["images"] == len(splits["protocols"][p]["test"])  # every test image, from the file
+                for k in ROW_KEYS - {"name", "protocol", "images"}:
+                    assert r[k] is None or math.isfinite(r[k])
+            gt = next(r for r in rows if r["name"] == "gt-bev")  # the GT map against itself
+            assert gt["bev_mse"] == 0.0 and gt["risk_iou_pct"] == 100.0 and gt["global_risk_mse"] == 0.0
+        md = (out / "study.md").read_text()
+        for title in ("Mixed", "Scene-disjoint"):
+            assert [r[1] for r in _table_rows(md, title)] == names
+        assert (out / "study_maps.png").stat().st_size > 0
+        runs = sorted(out.glob("runs/*/*/last.pt"))
+        assert len(runs) == 2 * len(PROTOCOLS)
+        stamps = {p: p.stat().st_mtime_ns for p in out.glob("runs/**/*") if p.is_file()}
+
+        # A rerun trains nothing (no file of any run changes) and reports the same rows.
+        assert cli_main(args) == 0
+        assert {p: p.stat().st_mtime_ns for p in out.glob("runs/**/*") if p.is_file()} == stamps
+        assert json.loads((out / "study.json").read_text())["rows"] == data["rows"]
+
+        # A larger budget continues every run from its checkpoint (a step budget keeps it short).
+        from sdca_models.training.checkpoint import load_checkpoint
+
+        steps = {p: load_checkpoint(p)["progress"]["step"] for p in runs}
+        more = [a if a != "0.02" else "20" for a in args]
+        assert cli_main([*more, "--set", f"runtime.max_steps={max(steps.values()) + 1}"]) == 0
+        for p in runs:
+            assert load_checkpoint(p)["progress"]["step"] > steps[p]
+        assert re.search(r"--budget 20 ", json.loads((out / "study.json").read_text())["command"])
