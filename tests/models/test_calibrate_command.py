@@ -148,6 +148,7 @@ def test_head_feet_on_a_real_scene(tmp_path, scene_subset, capsys):
     assert 0.5 < d["height_m"] < 100 and 0 < d["pitch_deg"] < 90
     assert 0 < d["height_sd_m"] < 1 and 0 < d["pitch_sd_deg"] < 5
     assert len(d["per_image"]) == 6 and d["per_image_spread"]["n_images"] == 6
+    assert d["covariance"].startswith("cluster-robust (6 images)")  # the file's images are the clusters
     # The heads the file's calibration predicts from the feet lie near the annotated heads.
     pairs = read_pairs_csv(path)
     cal = load_calibration(out)

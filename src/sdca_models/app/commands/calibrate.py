@@ -276,7 +276,7 @@ def _run_head_feet(args: argparse.Namespace) -> int:
     head = torch.from_numpy(pairs.head)
     feet = torch.from_numpy(pairs.feet)
     try:
-        cal = g.calibrate_head_feet(head, feet, fu, fv, uc, vc, **kw)
+        cal = g.calibrate_head_feet(head, feet, fu, fv, uc, vc, groups=pairs.image, **kw)
     except ValueError as exc:
         raise UsageError(f"{src}: {exc}") from None
     extra = dict(cal.extra)
