@@ -680,3 +680,20 @@ class TestPairsCsvOfEveryAnalysis:
         rows = _read_csv(out / "pairs.csv")
         assert len(rows) == 1
         assert all(r["distance_sd_m"] == "" and r["p_closer"] == "" for r in rows)
+
+
+def test_a_pair_outside_the_bev_map_does_not_stretch_the_picture(tmp_path):
+    from skimage import io
+
+    cam = g.GroundCamera.from_fov(6.0, 0.5, (96, 128)).to(F64)
+    xc = float(cam.bev_center()[0, 0])
+    inside = [[xc, 0.0], [xc + 1.0, 0.0]]
+    shapes = []
+    for k, world in enumerate((inside, [*inside, [60.0, 1.0], [60.0, 2.0]])):  # + a pair far beyond the map
+        (rep,), maps = A.analyze_world_points(
+            [torch.tensor(world, dtype=F64)], cam, (96, 128), keep_outside=True
+        )
+        assert rep.num_violating_pairs == k + 1
+        img = np.full((96, 128, 3), 255, np.uint8)
+        shapes.append(io.imread(A.save_analysis_picture(img, cam, maps, rep, tmp_path / f"{k}.png")).shape)
+    assert shapes[0] == shapes[1]

@@ -600,7 +600,11 @@ def save_analysis_picture(
     if len(drawn) <= 25:
         for i, j, d in drawn:
             a, b = pts[i], pts[j]
-            ax.text((a.u_bev + b.u_bev) / 2, (a.v_bev + b.v_bev) / 2, f"{d:.1f}", color="red", fontsize=6)
+            um, vm = (a.u_bev + b.u_bev) / 2, (a.v_bev + b.v_bev) / 2
+            # Only labels inside the map: one outside it (people beyond the BEV region are kept by
+            # analyze_world_points(keep_outside=True)) would stretch the saved figure around it.
+            if -0.5 <= um <= W_B - 0.5 and -0.5 <= vm <= H_B - 0.5:
+                ax.text(um, vm, f"{d:.1f}", color="red", fontsize=6)
     if report.people:
         ax.scatter(
             [p.u_bev for p in report.people], [p.v_bev for p in report.people], s=10, c="tab:green", zorder=3
