@@ -364,6 +364,7 @@ def run_study(
                 key = f"{n}:bevnet:{key}"
             else:
                 key = f"{n}:model-free"
+            key = f"{key}|{Path(data).resolve()}|test:{len(ds)}"  # a regenerated data set is new
             data_json = _cached_metrics(folder, key)
             if data_json is None:
                 from sdca_models.app.cli import checkpoint_magnification
