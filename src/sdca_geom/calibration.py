@@ -476,7 +476,7 @@ def _group_ids(groups: object, B: int, N: int) -> Tensor:
     try:
         t = torch.as_tensor(groups)
     except (TypeError, ValueError, RuntimeError):
-        labels = list(groups) if isinstance(groups, Sequence) and not isinstance(groups, str) else None
+        labels = list(groups) if hasattr(groups, "__len__") and not isinstance(groups, str) else None
         if labels is None or len(labels) != N:
             raise ValueError(f"groups: expected {N} image labels, one per pair, got {groups!r:.60}") from None
         index: dict = {}

@@ -191,7 +191,9 @@ def test_groups_labels_and_their_checks():
     hd, ft = torch.tensor(head[0]), torch.tensor(feet[0])
     a = g.calibrate_head_feet(hd, ft, FU, FV, UC, VC, groups=images[0])
     b = g.calibrate_head_feet(hd, ft, FU, FV, UC, VC, groups=[f"img{i}.jpg" for i in images[0]])
+    c = g.calibrate_head_feet(hd, ft, FU, FV, UC, VC, groups=np.array([f"{i}" for i in images[0]]))
     torch.testing.assert_close(a.covariance, b.covariance)
+    torch.testing.assert_close(a.covariance, c.covariance)
     assert a.extra["covariance"].startswith("cluster-robust (6 images)")
     # The robust sd is never below the model-based one (the floor), and the pose does not depend on it.
     plain = g.calibrate_head_feet(hd, ft, FU, FV, UC, VC)
