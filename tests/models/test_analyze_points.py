@@ -444,6 +444,8 @@ class TestRefusals:
         _usage_error(capsys, [*base, "--self-calibrate", "--image-size", "480", "640"], "feet points only")
         _usage_error(capsys, [*base, "--height", "6", "--pitch", "30"], "--image-size")
         _usage_error(capsys, [*base, "--height", "6", "--pitch", "30", "--self-calibrate"], "one source")
+        known = ["--height", "6", "--pitch", "30"]
+        _usage_error(capsys, [*base, *known, "--head-height", "1.7"], "--head-height")
         _usage_error(
             capsys, [*base, "--height", "6", "--pitch", "30", "--checkpoint", "x.pt"], "--checkpoint"
         )

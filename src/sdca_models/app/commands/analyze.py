@@ -193,6 +193,8 @@ def _check_args(args: argparse.Namespace) -> None:
             )
         if not Path(args.checkpoint).is_file():
             raise UsageError(f"--checkpoint: {args.checkpoint}: no such checkpoint file")
+    if args.head_height is not None and not args.self_calibrate:
+        raise UsageError("--head-height: only with --self-calibrate (the prior of the self-calibration)")
     if args.calibration is not None and not Path(args.calibration).is_file():
         raise UsageError(f"--calibration: {args.calibration}: no such file")
     for path in args.images:
