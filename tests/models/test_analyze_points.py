@@ -102,6 +102,7 @@ def _truth_pairs(world, d0=1.5):
 
 
 class TestFeetPoints:
+    @pytest.mark.slow
     def test_known_pose_reports_the_world_truth(self, tmp_path):
         h, pitch = 6.0, math.radians(30.0)
         K = _intrinsics()
@@ -206,7 +207,7 @@ class TestFeetPoints:
             "480",
             "640",
         ]
-        assert main([*argv, "--out", str(tmp_path / "o"), "--quiet"]) == 0
+        assert main([*argv, "--out", str(tmp_path / "o"), "--quiet", "--pictures", "0"]) == 0
         err = capsys.readouterr().err
         assert "warning" in err and "horizon" in err and "line(s) 3" in err
         people = _read_csv(tmp_path / "o" / "people.csv")
@@ -615,6 +616,7 @@ class TestVideo:
 
 
 class TestModelWithCalibration:
+    @pytest.mark.slow
     def test_the_model_takes_the_calibrated_pose(self, tmp_path, tiny_checkpoint, capsys):
         from skimage import io
 
