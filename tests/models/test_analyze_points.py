@@ -701,3 +701,40 @@ def test_a_pair_outside_the_bev_map_does_not_stretch_the_picture(tmp_path):
         img = np.full((96, 128, 3), 255, np.uint8)
         shapes.append(io.imread(A.save_analysis_picture(img, cam, maps, rep, tmp_path / f"{k}.png")).shape)
     assert shapes[0] == shapes[1]
+
+
+def test_the_cityuhk_annotation_csv_is_a_people_file(tmp_path):
+    # The data set's own CSV ("(row, col)" tuples): every person is analysed, Valid pairs calibrate.
+    rng = np.random.default_rng(2)
+    h, pitch = 6.5, math.radians(28.0)
+    K = _intrinsics()
+    world = np.stack([rng.uniform(6, 14, 24), rng.uniform(-3, 3, 24)], -1)
+    feet = _project(world, h, pitch, K)
+    head = _project(world, h, pitch, K, z=PA.HEAD_CENTRE_HEIGHT_M)
+    kinds = ["Valid"] * 20 + ["Estimation"] * 4
+    head[20:] += [[0.0, 25.0]] * 4  # estimated feet are off: they must not enter the fit
+    rows = [
+        ("http://x", f"img{k % 2}.jpg", f"({hd[1]:.4f}, {hd[0]:.4f})", f"({ft[1]:.4f}, {ft[0]:.4f})", t)
+        for k, (hd, ft, t) in enumerate(zip(head, feet, kinds, strict=True))
+    ]
+    src = _write_csv(tmp_path / "scene.csv", ["url", "source", "head", "feet", "type"], rows)
+    out = tmp_path / "o"
+    argv = [
+        "analyze",
+        "--points",
+        str(src),
+        "--self-calibrate",
+        "--image-size",
+        "480",
+        "640",
+        "--pictures",
+        "0",
+    ]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    cal = json.loads((out / "calibration.json").read_text())
+    assert cal["n_pairs"] == 20
+    assert cal["height_m"] == pytest.approx(h, rel=1e-3) and cal["pitch_deg"] == pytest.approx(28.0, abs=0.01)
+    people = _read_csv(out / "people.csv")
+    assert len(people) == 24  # the estimated ones are people too
+    got = {int(p["source_line"]): (float(p["x_m"]), float(p["y_m"])) for p in people}
+    np.testing.assert_allclose([got[k + 2] for k in range(24)], world, rtol=2e-3, atol=2e-3)

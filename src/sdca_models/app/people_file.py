@@ -7,7 +7,10 @@ Three layouts, told apart by the header (extra columns are ignored):
   ``y1 <= y2``): the feet are the bottom centre ``((x1 + x2) / 2, y2)``, the top of the head the top
   centre ``((x1 + x2) / 2, y1)`` (used by ``--self-calibrate`` with a stature prior);
 * ``image,head_u,head_v,feet_u,feet_v`` — head and feet points, the head at its centre as the
-  CityUHK-X annotations mark it (used by ``--self-calibrate`` with a head-centre prior).
+  CityUHK-X annotations mark it (used by ``--self-calibrate`` with a head-centre prior);
+* the CityUHK-X-BEV annotation CSV itself (``url,source,head,feet,type``, ``"(row, col)"`` tuples, read by
+  :func:`sdca_models.app.calibration_file.read_pairs_csv`): head/feet points of every person, ``Valid``
+  and ``Estimation`` (occluded, estimated feet) alike; a self-calibration uses the ``Valid`` ones.
 
 ``image`` names the image the person is in (a file name, matched against the images given on the command
 line). Rows of one image keep their order: a person's index within their image (0, 1, ...) is the ``id`` of
@@ -32,6 +35,29 @@ __all__ = ["BOX_COLUMNS", "FEET_COLUMNS", "HEAD_FEET_COLUMNS", "People", "read_p
 FEET_COLUMNS = ("image", "u", "v")
 BOX_COLUMNS = ("image", "x1", "y1", "x2", "y2")
 HEAD_FEET_COLUMNS = ("image", "head_u", "head_v", "feet_u", "feet_v")
+CITYUHK_COLUMNS = ("source", "head", "feet", "type")
+
+
+def _read_cityuhk(path: Path) -> People:
+    """The CityUHK-X-BEV annotation CSV as head/feet people (every type; ``calibrate`` marks ``Valid``)."""
+    from sdca_models.app.calibration_file import read_pairs_csv
+
+    every = read_pairs_csv(path, all_types=True)
+    try:
+        valid = read_pairs_csv(path, all_types=False).lines
+    except UsageError:  # only estimated feet
+        valid = np.zeros(0, dtype=np.int64)
+    return People(
+        feet=every.feet,
+        head=every.head,
+        score=None,
+        image=every.image,
+        images=every.images,
+        lines=every.lines,
+        kind="head-feet",
+        path=path,
+        calibrate=np.isin(every.lines, valid),
+    )
 
 
 @dataclass
@@ -48,6 +74,8 @@ class People:
         lines: ``(N,)`` the CSV line of each row (the header is line 1).
         kind: ``"feet"``, ``"boxes"`` or ``"head-feet"``.
         path: the file read.
+        calibrate: ``(N,)`` bool, the rows a self-calibration may use (all but estimated feet), or None
+            for all.
     """
 
     feet: np.ndarray
@@ -58,6 +86,7 @@ class People:
     lines: np.ndarray
     kind: str
     path: Path
+    calibrate: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -102,6 +131,9 @@ def read_people_csv(path: str | os.PathLike) -> People:
         except (csv.Error, UnicodeDecodeError) as exc:
             raise UsageError(f"{path}, line 1: not a readable CSV header: {exc}") from None
         reader.fieldnames = cols
+        if all(c in cols for c in CITYUHK_COLUMNS):
+            fh.close()
+            return _read_cityuhk(path)
         if all(c in cols for c in BOX_COLUMNS):
             kind, numeric = "boxes", BOX_COLUMNS[1:] + (("score",) if "score" in cols else ())
         elif all(c in cols for c in HEAD_FEET_COLUMNS):

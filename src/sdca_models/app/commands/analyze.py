@@ -604,6 +604,8 @@ def _run_points(args: argparse.Namespace) -> int:
         hh = args.head_height if args.head_height is not None else PA.head_height_for(people.kind)
         # The people of the given images (all of them when no images are given): one camera.
         use = np.isin(people.image, [people.images.index(n) for n in names if n in people.images])
+        if people.calibrate is not None:  # estimated (occluded) feet are people, not calibration targets
+            use &= people.calibrate
         calibration_used = PA.self_calibrate(
             people.head[use],
             people.feet[use],
