@@ -4,7 +4,7 @@ Every output value is a weighted sum of 4 rows of a ``(B·H·W, C)`` table of pi
 :func:`torch.nn.functional.embedding_bag` with per-tap bilinear weights, which reads each tap's ``C``
 contiguous values and writes every output value once. NCHW features reach the table through a tiled
 transpose (:func:`_transpose_rows`); channels-last features are the table. The gradients are exact:
-for the table a gather over the taps sorted by table row (:class:`_TableGrad`), for the tap weights (and
+for the table a gather over the taps sorted by table row (:class:`_GatherGrad`), for the tap weights (and
 through them the coordinates and the pose) ``embedding_bag``'s own. Callers (:mod:`sdca_geom.warp`)
 check their inputs first. :func:`_gather_into` writes the same gather into a caller's tensor (``out=``),
 a few MiB at a time. Design: ``docs/warp.md``; measurements: ``benchmarks/README.md``.
@@ -12,6 +12,8 @@ a few MiB at a time. Design: ``docs/warp.md``; measurements: ``benchmarks/README
 
 from __future__ import annotations
 
+import math
+import threading
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -120,7 +122,7 @@ _TILE_BYTES = 64
 _CHUNK_BYTES = 1 << 22
 
 
-def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
+def _transpose_rows(x: Tensor, B: int, R: int, K: int, out: Tensor | None = None) -> Tensor:
     """``(B, R, K)`` from a contiguous ``(B, K, R)`` buffer ``x``: a tiled transpose in two copies.
 
     A one-copy transpose reads (or writes) one element per cache line: ATen's 2-D transposed copy is
@@ -132,10 +134,11 @@ def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
     of images at a time, which stays in cache and keeps the workspace O(1) (with glibc's default malloc
     an input-sized temporary would be a fresh mmap, faulted in on every call). When ``k`` divides only
     ``R`` the blocks are taken along ``R`` (the same two copies in the other order); when it divides
-    neither, one permuted copy.
+    neither, one permuted copy. ``out``: a contiguous ``(B, R, K)`` tensor to write into (else a new one).
     """
     src = x.detach()  # never recorded by autograd: _PixelRows is the op
-    out = torch.empty(B, R, K, dtype=src.dtype, device=src.device)
+    if out is None:
+        out = torch.empty(B, R, K, dtype=src.dtype, device=src.device)
     k = max(1, _TILE_BYTES // src.element_size())
     if K % k == 0:
         tiles, staged = src.view(B, K // k, k, R).transpose(2, 3), out.view(B, R, K // k, k)
@@ -154,14 +157,56 @@ def _transpose_rows(x: Tensor, B: int, R: int, K: int) -> Tensor:
     return out
 
 
+#: Tables of NCHW input of at least this many bytes are written into a kept workspace (:func:`_workspace`).
+_WORKSPACE_MIN_BYTES = 1 << 20
+_workspaces = threading.local()
+
+
+def _workspace(shape: tuple[int, ...], like: Tensor) -> Tensor | None:
+    """A kept CPU tensor of ``shape`` for the pixel-row table, reused while nothing else holds it.
+
+    With glibc's default ``malloc`` every allocation above its ``mmap`` threshold (at most 32 MiB) is a
+    fresh mapping whose pages fault in on first touch: 50 MiB of table, ~12 800 page faults per call at
+    the BEV-Net workload. Each thread keeps its last table tensor and hands it out again when no other
+    tensor shares its storage (e.g. autograd has saved the table of a graph not yet run backward, or a
+    caller still holds a previous result): then a new tensor is made and kept instead. One table per
+    thread is kept, of the shape, dtype and device last used. ``None`` (a fresh table) under
+    :func:`torch.compile` and for tables under :data:`_WORKSPACE_MIN_BYTES` (those come from the heap).
+    """
+    if torch.compiler.is_compiling() or like.device.type != "cpu":
+        return None
+    if math.prod(shape) * like.element_size() < _WORKSPACE_MIN_BYTES:
+        return None
+    kept = getattr(_workspaces, "table", None)
+    # The use count of an unshared storage is 2 here: the kept tensor and the temporary storage object.
+    if (
+        kept is not None
+        and tuple(kept.shape) == shape
+        and kept.dtype == like.dtype
+        and torch._C._storage_Use_Count(kept.untyped_storage()._cdata) <= 2
+    ):
+        return kept
+    kept = _workspaces.table = torch.empty(shape, dtype=like.dtype, device=like.device)
+    return kept
+
+
+def _release_workspaces() -> None:
+    """Drop this thread's kept table (:func:`_workspace`)."""
+    _workspaces.table = None
+
+
 class _PixelRows(torch.autograd.Function):
-    """Contiguous NCHW ``(B, C, H, W)`` -> ``(B·H·W, C)`` pixel rows; the backward is :class:`_Planes`."""
+    """Contiguous NCHW ``(B, C, H, W)`` -> ``(B·H·W, C)`` pixel rows; the backward is :class:`_Planes`.
+
+    The rows are written into a kept workspace (:func:`_workspace`) where one is free.
+    """
 
     @staticmethod
     def forward(ctx, x: Tensor) -> Tensor:
         B, C, H, W = x.shape
         ctx.shape = (B, C, H, W)
-        return _transpose_rows(x.contiguous(), B, H * W, C).view(B * H * W, C)
+        ws = _workspace((B, H * W, C), x)
+        return _transpose_rows(x.contiguous(), B, H * W, C, ws).view(B * H * W, C)
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> Tensor:
@@ -231,39 +276,58 @@ def _scatter_plan(idx: Tensor, rows: int) -> Scatter:
     return Scatter(order, bags, _bag_offsets(keys, rows))
 
 
-class _TableGrad(torch.autograd.Function):
-    """Identity on the gathered rows; its backward gives the table's gradient (the gather's scatter).
+class _GatherGrad(torch.autograd.Function):
+    """Identity on the gathered rows; its backward gives the gradients of the table and the tap weights.
 
-    ``embedding_bag``'s own table gradient sorts the taps and then adds one scaled output-gradient row
-    per tap (an ``axpy`` of ``C`` values each). The same sum is a gather too: sorted by table row, the
-    taps of each row form a bag of output-gradient rows with the taps' weights, so the forward kernel
-    computes it, with identical values (``docs/warp.md``). The tap weights' gradient stays with
-    ``embedding_bag``.
-    ``scatter``: the taps' :func:`_scatter_plan`, if kept; else made in the backward.
+    The forward gather runs on detached inputs: ``embedding_bag`` with per-sample weights that require
+    grad takes a path that also records what its own backward needs, 3× slower than its forward-only
+    kernel at B = 1, C = 64 (the same at the BEV-Net workload). The backward computes:
+
+    * the table's gradient (the gather's scatter) as a gather too: ``embedding_bag``'s own table
+      gradient sorts the taps and then adds one scaled output-gradient row per tap (an ``axpy`` of
+      ``C`` values each); sorted by table row, the taps of each row form a bag of output-gradient rows
+      with the taps' weights, so the forward kernel computes the same sum (``docs/warp.md``).
+    * the tap weights' gradient ``<grad_out, tap row>`` with ``embedding_bag``'s own kernel
+      (``_embedding_bag_per_sample_weights_backward``, what its autograd calls; PyTorch does not
+      differentiate it, so a second derivative through it raises).
+
+    ``scatter``: the taps' :func:`_scatter_plan`, if kept; else made in the backward, only when the
+    table's gradient is needed.
     """
 
     @staticmethod
     def forward(ctx, out: Tensor, table: Tensor, idx: Tensor, wts: Tensor, scatter) -> Tensor:
         ctx.rows = table.shape[0]
-        ctx.save_for_backward(idx, wts, *(scatter or ()))
+        ctx.has_scatter = scatter is not None
+        # wts itself, not detached: under create_graph the table gradient stays differentiable in the pose.
+        ctx.save_for_backward(idx, wts, table.detach() if ctx.needs_input_grad[3] else None, *(scatter or ()))
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        idx, wts, *scatter = ctx.saved_tensors
-        grad_table = None
+        idx, wts, table, *scatter = ctx.saved_tensors
+        grad = grad.contiguous()
+        grad_table = grad_wts = None
         if ctx.needs_input_grad[1]:
-            order, bags, offsets = scatter or _scatter_plan(idx, ctx.rows)
+            order, bags, offsets = scatter if ctx.has_scatter else _scatter_plan(idx, ctx.rows)
             grad_table = F.embedding_bag(
-                bags, grad.contiguous(), offsets, mode="sum", per_sample_weights=wts.reshape(-1)[order]
+                bags, grad, offsets, mode="sum", per_sample_weights=wts.reshape(-1)[order]
             )
-        return grad, grad_table, None, None, None
+        if ctx.needs_input_grad[3]:
+            n, k = idx.shape
+            flat = idx.reshape(-1)
+            offsets = torch.arange(0, n * k, k, dtype=flat.dtype, device=flat.device)
+            bag_of = torch.arange(n * k, dtype=flat.dtype, device=flat.device).div_(k, rounding_mode="floor")
+            grad_wts = torch.ops.aten._embedding_bag_per_sample_weights_backward(
+                grad, table, flat, offsets, bag_of, 0, -1
+            ).view(n, k)
+        return grad, grad_table, None, grad_wts, None
 
 
 class _WeightGradGuard(torch.autograd.Function):
     """Identity on the tap weights that keeps unsupported second derivatives loud.
 
-    The gather runs on the detached table (its table gradient is :class:`_TableGrad`'s), so the weights'
+    The gather runs on the detached table (its gradients are :class:`_GatherGrad`'s), so the weights'
     gradient, ``<grad_out, tap row>``, would look constant in the table to a second differentiation and
     the cross term d(pose gradient)/d(features) would silently vanish. Under ``create_graph`` this adds
     zeros that depend on the table and raise when differentiated.
@@ -299,18 +363,18 @@ class _SecondOrderError(torch.autograd.Function):
 
 
 def _gather(idx: Tensor, table: Tensor, wts: Tensor, scatter: Callable[[], Scatter] | None = None) -> Tensor:
-    """``embedding_bag(idx, table, per_sample_weights=wts)``; the table gradient by :class:`_TableGrad`.
+    """``embedding_bag(idx, table, per_sample_weights=wts)``; the gradients by :class:`_GatherGrad`.
 
     ``scatter``: ``None`` or a callable returning the taps' :func:`_scatter_plan` (called only when the
     table's gradient will be needed).
     """
-    if not (table.requires_grad and torch.is_grad_enabled()):
+    if not (torch.is_grad_enabled() and (table.requires_grad or wts.requires_grad)):
         return F.embedding_bag(idx, table, mode="sum", per_sample_weights=wts)
-    if wts.requires_grad:
+    if wts.requires_grad and table.requires_grad:
         wts = _WeightGradGuard.apply(wts, table)
-    out = F.embedding_bag(idx, table.detach(), mode="sum", per_sample_weights=wts)
-    # wts itself, not detached: under create_graph the table gradient stays differentiable in the pose.
-    return _TableGrad.apply(out, table, idx, wts, None if scatter is None else scatter())
+    out = F.embedding_bag(idx, table.detach(), mode="sum", per_sample_weights=wts.detach())
+    kept = None if scatter is None or not table.requires_grad else scatter()
+    return _GatherGrad.apply(out, table, idx, wts, kept)
 
 
 def _coords(

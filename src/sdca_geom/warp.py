@@ -127,22 +127,46 @@ def _check_features(features: object, name: str = "features") -> Tensor:
     return features
 
 
-def _check_camera_values(cam: dict[str, Tensor]) -> None:
-    """All finite, ``fu, fv, vc > 0``: one stacked check; the per-argument checks name the culprit.
+_CAMERA_NAMES = ("height", "pitch", "fu", "fv", "uc", "vc")
+#: Per camera argument (rows of the stacked ``(6, B)`` camera): the open lower bound of the check
+#: (``fu, fv, vc > 0``; ``-inf`` only excludes ``-inf`` and NaN), and the clamp of the warp.
+_CHECK_LOW = (-math.inf, -math.inf, 0.0, 0.0, -math.inf, 0.0)
+_CLAMP_LOW = (HEIGHT_MIN, PITCH_MIN, -math.inf, -math.inf, -math.inf, -math.inf)
+_CLAMP_HIGH = (math.inf, PITCH_MAX, math.inf, math.inf, math.inf, math.inf)
+_constants: dict[tuple, Tensor] = {}
+
+
+def _constant(values: tuple, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``torch.tensor(values).view(shape)``, made once per dtype and device (outside inference mode, so
+    that autograd may save it); under :func:`torch.compile` made in the graph."""
+    if torch.compiler.is_compiling():
+        return torch.tensor(values, dtype=dtype, device=device).view(shape)
+    key = (values, shape, dtype, device)
+    t = _constants.get(key)
+    if t is None:
+        with torch.inference_mode(False):
+            t = _constants[key] = torch.tensor(values, dtype=dtype, device=device).view(shape)
+    return t
+
+
+def _check_camera_values(vals: Tensor) -> None:
+    """All finite, ``fu, fv, vc > 0`` on the stacked ``(6, B)`` camera: one check; the per-argument
+    checks name the culprit.
 
     In eager mode on the CPU a failure of the stacked check reruns the per-argument checks, which raise
     the ``ValueError`` naming the argument; elsewhere (accelerators, :func:`torch.compile`) the stacked
     check goes to :func:`sdca_geom._checks.check_value`, which does not wait on the device.
     """
-    vals = torch.stack(list(cam.values()))  # (6, B)
-    ok = torch.isfinite(vals)
-    ok[2:4] &= vals[2:4] > 0  # fu, fv
-    ok[5] &= vals[5] > 0  # vc > 0 keeps the BEV scale s ∝ vc finite and positive
+    if checks_mode() == "off":
+        return
+    low = _constant(_CHECK_LOW, (6, 1), vals.dtype, vals.device)
+    ok = (vals > low) & (vals < math.inf)  # False for NaN, ±inf and where a positive one is ≤ 0
     if torch.compiler.is_compiling() or vals.device.type != "cpu":
         check_value(ok, "the camera arguments must be finite, with fu, fv and vc > 0")
         return
-    if checks_mode() == "off" or bool(ok.all()):
+    if bool(ok.all()):
         return
+    cam = dict(zip(_CAMERA_NAMES, vals.unbind(0), strict=True))
     check_finite(**cam)
     check_positive(fu=cam["fu"], fv=cam["fv"], vc=cam["vc"])
 
@@ -182,13 +206,15 @@ def _camera(features: Tensor | None, args: CameraArgs, image_size: tuple[int, in
         raise ValueError(f"features have batch size {B} but the camera arguments have batch size {batch}")
     cdt = tensors[0].dtype
     gdt = _geometry_dtype(tensors[0].device if features is None else features.device)
-    h, th, fu_, fv_, uc_, vc_ = (t.to(gdt).expand(B) for t in tensors)
+    # One (6, B) tensor: the conversion, the check and both clamps are one op each, not one per argument.
+    vals = torch.stack(tensors).to(gdt).expand(6, B)
     # vc > 0 keeps the BEV scale s = (2 vc / H_B) h / (sin θ (vc cos θ + fv sin θ)) finite and positive.
-    _check_camera_values({"height": h, "pitch": th, "fu": fu_, "fv": fv_, "uc": uc_, "vc": vc_})
-    ph, _ = plane_heights_tensor(plane_heights, B, gdt, h.device, name="plane_heights")
+    _check_camera_values(vals)
+    ph, _ = plane_heights_tensor(plane_heights, B, gdt, vals.device, name="plane_heights")
     check_finite(plane_heights=ph)
-    h = h.clamp(min=HEIGHT_MIN)
-    th = th.clamp(PITCH_MIN, PITCH_MAX)
+    low = _constant(_CLAMP_LOW, (6, 1), gdt, vals.device)
+    high = _constant(_CLAMP_HIGH, (6, 1), gdt, vals.device)
+    h, th, fu_, fv_, uc_, vc_ = torch.clamp(vals, low, high).unbind(0)  # h ≥ HEIGHT_MIN, θ in the range
     return _Camera(cdt, h, th, fu_, fv_, uc_, vc_, ph)
 
 
@@ -203,14 +229,6 @@ def _check_matrices(Hm: Tensor, name: str | None = None) -> None:
         f"{what} must be finite with entries below {_MAX_ENTRY:g} in magnitude"
         + ("" if name else " (check the intrinsics and plane heights)"),
     )
-
-
-def _ihb(cam: _Camera, bev_size: tuple[int, int]) -> Tensor:
-    """``(B, M, 3, 3)`` image-from-BEV homographies (paper eq. 5): ``(B,)`` cameras, ``(B, M)`` planes."""
-    c = lambda t: t.unsqueeze(-1)
-    h, th = c(cam.height), c(cam.pitch)
-    hp = h - cam.plane_heights
-    return _h._iHB(h, hp, torch.cos(th), torch.sin(th), c(cam.fu), c(cam.fv), c(cam.uc), c(cam.vc), bev_size)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -300,10 +318,58 @@ def _bev_geometry(
     cam = _camera(features, args, image_size)
     if cam.plane_heights.dim() == 2 and cam.plane_heights.shape[1] == 0:
         raise ValueError("plane_heights must hold at least one plane height, got an empty group")
-    Hm = _ihb(cam, size)
-    _check_matrices(Hm)
-    X, Y, w = _project(Hm, size, separable=True)  # _I H_B's first column is (·, 0, 0) by construction
+    return _bev_grid(cam, size)
+
+
+def _bev_grid(cam: _Camera, size: tuple[int, int]) -> Projection:
+    """``_I H_B (u^B, v^B, 1)`` over the BEV grid (paper eq. 5 and 9), from the matrix entries directly.
+
+    The entries of :func:`sdca_geom.homography.image_from_bev` multiplied out (``a = cos θ``,
+    ``b = sin θ``, BEV scale ``s``, ``h' = h - h0``): row ``r`` of ``_I H_B`` is
+    ``(e_r, R_r, P_r + h' Q_r)`` with ``e_1 = e_2 = 0`` (the separable case), where ``e_0, R, P, Q`` are
+    per camera and only the last column depends on the plane. So the three rows of all planes are one
+    broadcast ``R v^B + (P + h' Q)``, and ``X`` adds ``e_0 u^B``: a few dozen small ops instead of
+    building, checking and applying ``(B, M, 3, 3)`` matrices. Values agree with
+    ``_project(image_from_bev(...))`` to rounding. Returns ``X (B, M, H_B, W_B)``, ``Y, w (B, M, H_B, 1)``.
+    """
+    Hb, Wb = size
+    h, th, fu, fv, uc, vc = cam.height, cam.pitch, cam.fu, cam.fv, cam.uc, cam.vc
+    a, b = torch.cos(th), torch.sin(th)
+    s = (2.0 / Hb) * (vc * h) / (b * (vc * a + fv * b))  # the BEV scale (homography._scale)
+    c = h * a / b + s * (Hb / 2)  # world x of BEV row v^B = 0
+    d = s * (Wb / 2)  # world y of BEV column u^B = 0 (y_c = 0)
+    g = vc * a - fv * b
+    # Rows (X, Y, w): the v^B coefficient R, the constant P + h' Q; each (3, B).
+    R = torch.stack([uc * a, g, a]) * -s
+    P = torch.stack([uc * a * c - fu * d, g * c, a * c])
+    Q = torch.stack([uc * b, fv * a + vc * b, b])
+    hp = h.unsqueeze(-1) - cam.plane_heights  # (B, M)
+    const = P.unsqueeze(-1) + Q.unsqueeze(-1) * hp  # (3, B, M)
+    e0 = fu * s
+    # Finite entries below _MAX_ENTRY: the check _check_matrices makes of the (B, M, 3, 3) matrices.
+    check_value(
+        (torch.cat([const.flatten(), R.flatten(), e0]).abs() < _MAX_ENTRY),
+        f"the camera arguments give a homography that must be finite with entries below {_MAX_ENTRY:g} in "
+        "magnitude (check the intrinsics and plane heights)",
+    )
+    ub = _arange(Wb, h.dtype, h.device)
+    vb = _arange(Hb, h.dtype, h.device).unsqueeze(-1)
+    rows = R[:, :, None, None, None] * vb + const[..., None, None]  # (3, B, M, H_B, 1)
+    X, Y, w = rows.unbind(0)
+    X = e0[:, None, None, None] * ub + X
     return Projection(X, Y, w, cam.dtype)
+
+
+def _arange(n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``torch.arange(n)``, kept per size, dtype and device (see :func:`_constant`)."""
+    if torch.compiler.is_compiling():
+        return torch.arange(n, dtype=dtype, device=device)
+    key = ("arange", n, dtype, device)
+    t = _constants.get(key)
+    if t is None:
+        with torch.inference_mode(False):
+            t = _constants[key] = torch.arange(n, dtype=dtype, device=device)
+    return t
 
 
 def _check_out(out: object, shape: tuple[int, ...], features: Tensor, needs_grad: bool) -> Tensor:

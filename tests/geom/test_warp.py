@@ -341,6 +341,39 @@ class TestBevWarp:
         torch.testing.assert_close(out, expect, atol=1e-10, rtol=0)
         assert torch.equal(out, outc) and torch.equal(x.grad, xc.grad)
 
+    def test_table_workspace_is_reused_only_when_free(self, monkeypatch):
+        # The NCHW table goes into a kept per-thread workspace (glibc's default malloc would fault in a
+        # fresh mmap every call). It must be handed out again only when nothing else shares it: a graph
+        # not yet run backward keeps its table, and both graphs' gradients stay those of the reference.
+        monkeypatch.setattr(S_, "_WORKSPACE_MIN_BYTES", 1)
+        S_._release_workspaces()
+        f = torch.randn(2, 16, 12, 16, dtype=f64)
+        cam = _cam(2, scale=1 / 32)
+        c = (cam["height"], cam["pitch"], cam["fu"], cam["fv"], 8.0, 6.0)
+        planes = (0.0, 1.5)
+        t1 = S_._pixel_rows(f)
+        ptr = t1.data_ptr()
+        del t1
+        t2 = S_._pixel_rows(f * 2)
+        assert t2.data_ptr() == ptr  # free again: reused
+        t3 = S_._pixel_rows(f * 3)
+        assert t3.data_ptr() != ptr  # t2 still alive: a new table
+        assert torch.equal(t2, (f * 2).permute(0, 2, 3, 1).reshape(-1, 16))
+        del t2, t3
+        x1, x2 = f.clone().requires_grad_(), (2 * f).requires_grad_()
+        h1 = cam["height"].clone().requires_grad_()
+        out1 = g.bev_warp(x1, h1, *c[1:], plane_heights=planes)  # its table saved for the backward
+        out2 = g.bev_warp(x2, *c, plane_heights=planes)
+        gout = torch.randn_like(out1)
+        (out2 * gout).sum().backward()
+        (out1 * gout).sum().backward()
+        xr, hr = f.clone().requires_grad_(), cam["height"].clone().requires_grad_()
+        (reference_bev_warp(xr, hr, *c[1:], planes, (12, 16)) * gout).sum().backward()
+        torch.testing.assert_close(x1.grad, xr.grad, atol=1e-10, rtol=0)
+        torch.testing.assert_close(x2.grad, xr.grad, atol=1e-10, rtol=0)  # linear in the features
+        torch.testing.assert_close(h1.grad, hr.grad, atol=1e-8, rtol=1e-8)
+        S_._release_workspaces()
+
     def test_nchw_input_in_inference_mode(self):
         f = torch.randn(4, 16, 12, 16)
         cam = _cam(4, dtype=torch.float32, scale=1 / 32)
@@ -959,3 +992,52 @@ class TestCompile:
         (ge,) = torch.autograd.grad(ref_out.square().sum(), f)
         torch.testing.assert_close(out, ref_out, rtol=1e-6, atol=1e-6)
         torch.testing.assert_close(gc, ge, rtol=1e-5, atol=1e-5)
+
+
+def _top_level_ops(fn, nested: bool = False) -> list[str]:
+    """The ATen ops ``fn`` dispatches from Python (ops called inside other ATen ops left out unless
+    ``nested``)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    return [
+        e.name
+        for e in prof.events()
+        if e.name.startswith("aten::")
+        and (nested or e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))
+    ]
+
+
+class TestOverhead:
+    """The small case is bound by the number of ops: keep the fixed work per call down (issue 16)."""
+
+    def test_forward_under_autograd_runs_the_forward_only_gather(self):
+        # embedding_bag with per-sample weights that require grad takes a recording path (3x slower at
+        # B 1, C 64); the warp gathers on detached inputs and supplies both gradients itself.
+        f = torch.randn(1, 8, 12, 16, requires_grad=True)
+        cam = {k: v.float().requires_grad_() for k, v in _cam(1, scale=1 / 32).items()}
+        ops = _top_level_ops(lambda: g.bev_warp(f, **cam, plane_heights=(0.0, 1.5)), nested=True)
+        assert "aten::_embedding_bag_forward_only" in ops and "aten::_embedding_bag" not in ops
+
+    def test_geometry_is_a_few_dozen_ops(self):
+        # The camera check, clamps and the 9 planes' grid from the homography entries directly: 98 ops on
+        # 2026-12-17 (153 when the (B, M, 3, 3) matrices were built, checked and applied).
+        cam = _cam(1, dtype=torch.float32, scale=1 / 8)
+        args = W_.CameraArgs(*cam.values(), None, None, (*g.HEAD_PLANE_HEIGHTS, 0.0))
+        f = torch.randn(1, 4, 48, 64)
+        with torch.no_grad():
+            ops = _top_level_ops(lambda: W_._bev_geometry(f, (48, 64), (48, 64), args))
+        assert len(ops) <= 110, len(ops)
+
+    def test_grid_from_the_entries_equals_the_projected_homographies(self):
+        # _bev_grid against _project(image_from_bev(...)), the matrices built and applied in full.
+        cam = _cam(3, scale=1 / 8)
+        planes = torch.tensor([[0.0, 1.2, 1.8], [0.5, 1.1, 9.0], [-1.0, 2.0, 3.0]], dtype=f64)
+        c = W_._camera(None, W_.CameraArgs(*cam.values(), 30.0, 20.0, planes), (48, 64))
+        got = W_._bev_grid(c, (40, 56))
+        Hm = g.image_from_bev(c.height, c.pitch, c.fu, c.fv, c.uc, c.vc, (40, 56), planes)
+        expect = S_._project(Hm, (40, 56))
+        for a, b in zip(got[:3], expect, strict=True):
+            assert a.shape == b.shape
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-9)
