@@ -714,7 +714,7 @@ def test_the_cityuhk_annotation_csv_is_a_people_file(tmp_path):
     kinds = ["Valid"] * 20 + ["Estimation"] * 4
     head[20:] += [[0.0, 25.0]] * 4  # estimated feet are off: they must not enter the fit
     rows = [
-        ("http://x", f"img{k % 2}.jpg", f"({hd[1]:.4f}, {hd[0]:.4f})", f"({ft[1]:.4f}, {ft[0]:.4f})", t)
+        ("http://x", f"img{k % 6}.jpg", f"({hd[1]:.4f}, {hd[0]:.4f})", f"({ft[1]:.4f}, {ft[0]:.4f})", t)
         for k, (hd, ft, t) in enumerate(zip(head, feet, kinds, strict=True))
     ]
     src = _write_csv(tmp_path / "scene.csv", ["url", "source", "head", "feet", "type"], rows)
@@ -733,6 +733,7 @@ def test_the_cityuhk_annotation_csv_is_a_people_file(tmp_path):
     assert main([*argv, "--out", str(out), "--quiet"]) == 0
     cal = json.loads((out / "calibration.json").read_text())
     assert cal["n_pairs"] == 20
+    assert cal["covariance"].startswith("cluster-robust (6 images")  # the images are the clusters
     assert cal["height_m"] == pytest.approx(h, rel=1e-3) and cal["pitch_deg"] == pytest.approx(28.0, abs=0.01)
     people = _read_csv(out / "people.csv")
     assert len(people) == 24  # the estimated ones are people too

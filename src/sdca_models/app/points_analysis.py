@@ -114,6 +114,7 @@ def self_calibrate(
     head_height_sd: float = HEAD_HEIGHT_SD_M,
     source: str = "--self-calibrate",
     columns_from_fit: bool = False,
+    groups: np.ndarray | None = None,
 ) -> g.Calibration:
     """Calibrate one camera from the heads and feet of all its people (every image pooled).
 
@@ -122,6 +123,8 @@ def self_calibrate(
         intrinsics: ``(fu, fv, uc, vc)`` pixels of ``image_size``.
         head_height: the height of the ``head`` points above the ground (metres): :data:`STATURE_M` for
             the tops of boxes, :data:`HEAD_CENTRE_HEIGHT_M` for head centres.
+        groups: ``(N,)`` the image of each person: the covariance then treats the people of one image as
+            one cluster of possibly correlated errors (:func:`sdca_geom.calibrate_head_feet`).
         columns_from_fit: the heads' columns are not known (box tops): only their rows are evidence.
             A box gives the row of the top of the head but not its column: a person off the image's centre
             line leans in the image (verticals converge on the nadir), so the head is not straight above
@@ -141,11 +144,12 @@ def self_calibrate(
     head_t = torch.from_numpy(np.array(head, dtype=np.float64))
     feet_t = torch.from_numpy(np.asarray(feet, dtype=np.float64))
     try:
-        cal = g.calibrate_head_feet(
-            head_t, feet_t, fu, fv, uc, vc, head_height=head_height, head_height_sd=head_height_sd
-        )
+        kw = {"head_height": head_height, "head_height_sd": head_height_sd}
+        if groups is not None and len(np.unique(groups)) > 1:
+            kw["groups"] = torch.from_numpy(np.asarray(groups, dtype=np.int64))
+        cal = g.calibrate_head_feet(head_t, feet_t, fu, fv, uc, vc, **kw)
         if columns_from_fit:
-            cal = _fit_rows_only(cal, head_t, feet_t, intrinsics, head_height, head_height_sd)
+            cal = _fit_rows_only(cal, head_t, feet_t, intrinsics, kw)
     except ValueError as exc:
         raise UsageError(f"{source}: cannot calibrate from these people: {exc}") from None
     warns = list(cal.warnings)
@@ -156,7 +160,7 @@ def self_calibrate(
     )
 
 
-def _fit_rows_only(cal0, head, feet, intrinsics, head_height, head_height_sd) -> g.Calibration:
+def _fit_rows_only(cal0, head, feet, intrinsics, kw) -> g.Calibration:
     """The fixed point of :func:`self_calibrate`'s ``columns_from_fit`` (see there), from ``cal0``."""
     fu, fv, uc, vc = intrinsics
     rows = head[:, 1].clone()
@@ -165,16 +169,7 @@ def _fit_rows_only(cal0, head, feet, intrinsics, head_height, head_height_sd) ->
         trial = dataclasses.replace(cal0, height=float(p[0]), pitch=float(p[1]))
         pred = g.predict_heads(trial, feet)
         cols = torch.where(torch.isfinite(pred[:, 0]), pred[:, 0], feet[:, 0])
-        c = g.calibrate_head_feet(
-            torch.stack([cols, rows], -1),
-            feet,
-            fu,
-            fv,
-            uc,
-            vc,
-            head_height=head_height,
-            head_height_sd=head_height_sd,
-        )
+        c = g.calibrate_head_feet(torch.stack([cols, rows], -1), feet, fu, fv, uc, vc, **kw)
         return np.array([c.height, c.pitch]), c
 
     p = np.array([cal0.height, cal0.pitch])

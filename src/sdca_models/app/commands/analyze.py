@@ -615,6 +615,7 @@ def _run_points(args: argparse.Namespace) -> int:
             args.head_height_sd,
             source=f"--self-calibrate: {source}",
             columns_from_fit=people.kind == "boxes",
+            groups=people.image[use],
         )
         cam = calibration_used.camera()
         pose = P.PoseUncertainty.from_calibration(calibration_used)
