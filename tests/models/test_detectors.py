@@ -232,7 +232,7 @@ class TestDetHog:
 
         monkeypatch.setattr(hog, "detect_people", fake)
         bev = det_hog_predictor(sigma=5.0)(_batch(near_render))
-        assert seen == [((384, 512, 3), np.uint8, 2.0)]
+        assert seen == [((384, 512, 3), np.uint8, 3.0)]
         assert bev.shape == (1, 1, 384, 512)
         # one person's mass (a Gaussian of σ = 5 px well inside the map sums to 1)
         assert float(bev.sum()) == pytest.approx(1.0, abs=0.02)

@@ -196,7 +196,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--det-noise", type=float, default=0.05, help="box-edge noise, share of the box height (0.05)"
     )
     det.add_argument("--det-seed", type=int, default=0, help="random seed (0)")
-    p.add_argument("--hog-upscale", type=float, default=2.0, help="det-hog: scale the image before HOG (2)")
+    p.add_argument("--hog-upscale", type=float, default=3.0, help="det-hog: scale the image before HOG (3)")
     p.add_argument("--teacher-forcing", action="store_true", help="warp with the GT pose (diagnostic)")
     p.add_argument(
         "--gt-from",

@@ -27,12 +27,12 @@ __all__ = ["APP_BASELINES", "DET_HOG_DEFAULTS", "batch_images_uint8", "det_hog_p
 #: Baselines that the application room supplies (name → one-line description), beside
 #: :data:`sdca_models.evaluation.baselines.BASELINES`.
 APP_BASELINES: dict[str, str] = {
-    "det-hog": "OpenCV's HOG people detector on the image (upscaled 2x, the [detect] extra), feet at the "
+    "det-hog": "OpenCV's HOG people detector on the image (upscaled 3x, the [detect] extra), feet at the "
     "bottom centre of its boxes, BEV with the GT pose (docs/application.md: its recall)",
 }
 
 #: The detector settings of the ``det-hog`` row (``docs/application.md`` gives the measurements behind them).
-DET_HOG_DEFAULTS: dict[str, Any] = {"upscale": 2.0, "win_stride": 8, "scale": 1.05, "min_score": 0.0}
+DET_HOG_DEFAULTS: dict[str, Any] = {"upscale": 3.0, "win_stride": 8, "scale": 1.05, "min_score": 0.0}
 
 
 def batch_images_uint8(batch: Mapping[str, Tensor]) -> np.ndarray:
