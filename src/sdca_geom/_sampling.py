@@ -120,6 +120,9 @@ def _taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.dtype
 _TILE_BYTES = 64
 #: The tiled transpose goes through a reused buffer of about this many bytes, a few images at a time.
 _CHUNK_BYTES = 1 << 22
+#: Tables of at most this many bytes fit in cache: one permuted copy is faster there (B 1, C 64, 48×64,
+#: 1 thread: 0.33 vs 0.64 ms; 1.5 MiB: 0.82 vs 1.23 ms; 3 MiB: 2.8 vs 2.4 ms; 6 MiB: 9.4 vs 5.3 ms).
+_TILED_MIN_BYTES = 1 << 21
 
 
 def _transpose_rows(x: Tensor, B: int, R: int, K: int, out: Tensor | None = None) -> Tensor:
@@ -134,12 +137,15 @@ def _transpose_rows(x: Tensor, B: int, R: int, K: int, out: Tensor | None = None
     of images at a time, which stays in cache and keeps the workspace O(1) (with glibc's default malloc
     an input-sized temporary would be a fresh mmap, faulted in on every call). When ``k`` divides only
     ``R`` the blocks are taken along ``R`` (the same two copies in the other order); when it divides
-    neither, one permuted copy. ``out``: a contiguous ``(B, R, K)`` tensor to write into (else a new one).
+    neither, or the whole fits in cache (:data:`_TILED_MIN_BYTES`), one permuted copy. ``out``: a
+    contiguous ``(B, R, K)`` tensor to write into (else a new one).
     """
     src = x.detach()  # never recorded by autograd: _PixelRows is the op
     if out is None:
         out = torch.empty(B, R, K, dtype=src.dtype, device=src.device)
     k = max(1, _TILE_BYTES // src.element_size())
+    if B * R * K * src.element_size() <= _TILED_MIN_BYTES:
+        return out.copy_(src.view(B, K, R).transpose(1, 2))
     if K % k == 0:
         tiles, staged = src.view(B, K // k, k, R).transpose(2, 3), out.view(B, R, K // k, k)
         swap = lambda t: t.transpose(1, 2)  # (n, K/k, R, k) -> (n, R, K/k, k)

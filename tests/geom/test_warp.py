@@ -309,8 +309,13 @@ class TestBevWarp:
             (1, 64, 6, torch.bfloat16),  # blocks of 32 two-byte values
         ],
     )
-    @pytest.mark.parametrize("chunk_images", [None, 1, 2])  # one chunk; per image; 2 + a remainder
+    @pytest.mark.parametrize("chunk_images", [None, 1, 2, "untiled"])  # one chunk; per image; 2 + rest
     def test_tiled_transpose_is_a_transpose(self, B, K, R, dtype, chunk_images, monkeypatch):
+        # Tables that fit in cache take one permuted copy; the tiles are tested with that limit at 0.
+        if chunk_images == "untiled":
+            chunk_images = None
+        else:
+            monkeypatch.setattr(S_, "_TILED_MIN_BYTES", 0)
         x = torch.randn(B, K, R).to(dtype)
         x.view(-1)[::7] = float("nan")  # copies move bits: non-finite values stay where they are
         x.view(-1)[3::11] = float("inf")
@@ -1041,3 +1046,13 @@ class TestOverhead:
         for a, b in zip(got[:3], expect, strict=True):
             assert a.shape == b.shape
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-9)
+
+    def test_a_table_that_fits_in_cache_is_one_copy(self):
+        # B 1, C 64, 48x64 (0.8 MiB): one permuted copy (2x faster there than the two tiled copies,
+        # which win on tables past the cache); the 6 MiB table of B 2, C 256 keeps the tiles.
+        small, large = torch.randn(1, 64, 3072), torch.randn(2, 256, 3072)
+        ops = _top_level_ops(lambda: S_._transpose_rows(small, 1, 3072, 64))
+        assert ops.count("aten::copy_") == 1, ops
+        ops = _top_level_ops(lambda: S_._transpose_rows(large, 2, 3072, 256))
+        assert ops.count("aten::copy_") == 2 * 2, ops  # two copies per chunk of ~4 MiB (one image)
+        assert torch.equal(S_._transpose_rows(small, 1, 3072, 64), small.transpose(1, 2))
