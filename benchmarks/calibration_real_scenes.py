@@ -6,7 +6,7 @@ images, predict the other half's heads from their feet, report the median pixel 
 person's pixel height (head–feet distance). Honesty of the sds: the pooled sd (model-based and reported)
 against the scatter of fits on complementary image halves, and each image's sd against its image's
 deviation from the pooled fit. Nothing is tuned to these scenes; the defaults of ``calibrate_head_feet``
-are used throughout.
+are used throughout (head height ``sdca_geom.HEAD_CENTRE_HEIGHT_M``, 1.60 m: CityUHK-X marks head centres).
 
     python benchmarks/calibration_real_scenes.py [--data DIR] [--splits 5] [--halves 20] [--all-types]
 """
@@ -103,7 +103,7 @@ def scene_report(path: Path, splits: int, all_types: bool = False, halves: int =
     # Context: the same held-out metric under the centre of the data set's stated ranges (9.1 m, 37.5°).
     centre = g.Calibration(
         height=9.1, pitch=math.radians(37.5), covariance=torch.zeros(2, 2, dtype=torch.float64),
-        fu=fu, fv=fv, uc=W / 2, vc=H / 2, head_height=1.75,
+        fu=fu, fv=fv, uc=W / 2, vc=H / 2, head_height=g.HEAD_CENTRE_HEIGHT_M,
     )  # fmt: skip
     return {
         "scene": path.stem,

@@ -10,6 +10,8 @@ numpy. Conventions: ``docs/geometry.md``.
 from ._checks import PITCH_MAX, PITCH_MIN, checks, checks_mode, set_checks
 from .calibration import (
     CALIBRATION_FORMAT,
+    HEAD_CENTRE_HEIGHT_M,
+    HEAD_TOP_HEIGHT_M,
     Calibration,
     calibrate_ground_points,
     calibrate_head_feet,
@@ -51,7 +53,9 @@ __version__ = "0.1.0"
 __all__ = [
     "CALIBRATION_FORMAT",
     "CITYUHK_FOV_DEG",
+    "HEAD_CENTRE_HEIGHT_M",
     "HEAD_PLANE_HEIGHTS",
+    "HEAD_TOP_HEIGHT_M",
     "HEIGHT_MIN",
     "PITCH_MAX",
     "PITCH_MIN",

@@ -36,6 +36,8 @@ from .points import image_to_world, world_to_image
 
 __all__ = [
     "CALIBRATION_FORMAT",
+    "HEAD_CENTRE_HEIGHT_M",
+    "HEAD_TOP_HEIGHT_M",
     "HEIGHT_BOUNDS",
     "STATED_HEIGHT_RANGE",
     "STATED_PITCH_RANGE_DEG",
@@ -48,6 +50,13 @@ __all__ = [
 
 #: The ``format`` tag of a calibration dictionary / JSON file.
 CALIBRATION_FORMAT = "sdca-calibration/1"
+#: Height above the ground of a head-centre annotation (CityUHK-X's heads, the synthetic scenes' head
+#: points), metres: mean adult stature (:data:`HEAD_TOP_HEIGHT_M`) less the head's radius (~0.11 m).
+#: The default head height of :func:`calibrate_head_feet`. Not the paper's 1.75 m, which is a stature
+#: (its CC baseline subtracts it from the camera height); see ``docs/calibration.md``.
+HEAD_CENTRE_HEIGHT_M = 1.60
+#: Height above the ground of the top of a person box (the top of the head): mean adult stature, metres.
+HEAD_TOP_HEIGHT_M = 1.70
 #: Bounds of the fitted camera height, metres (wide enough for any real camera).
 HEIGHT_BOUNDS = (0.5, 100.0)
 #: The CityUHK-X data set's stated camera ranges; an estimate outside them only warns.
@@ -627,7 +636,7 @@ def calibrate_head_feet_batch(
     uc: float | Tensor,
     vc: float | Tensor,
     *,
-    head_height: float = 1.75,
+    head_height: float = HEAD_CENTRE_HEIGHT_M,
     head_height_sd: float = 0.07,
     valid: Tensor | None = None,
     groups: Tensor | None = None,
@@ -759,7 +768,7 @@ def calibrate_head_feet(
     uc: float,
     vc: float,
     *,
-    head_height: float = 1.75,
+    head_height: float = HEAD_CENTRE_HEIGHT_M,
     head_height_sd: float = 0.07,
     valid: Tensor | None = None,
     groups: Sequence | Tensor | None = None,
@@ -790,7 +799,10 @@ def calibrate_head_feet(
     Args:
         head, feet: ``(N, 2)`` pixels ``(u, v)`` (u = column, v = row) of the same people.
         fu, fv, uc, vc: intrinsics, pixels of the same image.
-        head_height: assumed height of a head above the ground, metres.
+        head_height: assumed height of the ``head`` points above the ground, metres: by default
+            :data:`HEAD_CENTRE_HEIGHT_M` (1.60, head centres); :data:`HEAD_TOP_HEIGHT_M` (1.70) for the
+            tops of heads (person boxes); 1.75 for the paper's pedestrian-height convention. The fitted
+            height scales exactly with it; the pitch does not depend on it.
         head_height_sd: prior spread of people's head heights, metres (0.07 by default).
         valid: ``(N,)`` bool, pairs to use (default all). Pairs with the head not above the feet or
             non-finite coordinates are skipped with a warning.
@@ -834,7 +846,7 @@ def predict_heads(calibration: Calibration, feet: Tensor, head_height: float | N
     feet = _as_points(feet, "feet", False)[None]
     hh = calibration.head_height if head_height is None else head_height
     if hh is None:
-        hh = 1.75
+        hh = HEAD_CENTRE_HEIGHT_M
     K = _intrinsics(calibration.fu, calibration.fv, calibration.uc, calibration.vc, 1)
     h = torch.tensor([calibration.height], dtype=_F64)
     th = torch.tensor([calibration.pitch], dtype=_F64)

@@ -17,6 +17,9 @@ import sdca_geom as g
 from sdca_geom.calibration import Calibration
 
 H, W = 384, 512
+#: Mean height of the synthetic people's head points: the head centres' plane decided for the default of
+#: ``calibrate_head_feet`` (1.60 m, docs/calibration.md), stated here independently of the code.
+HEAD_MEAN = 1.60
 FU, FV = g.focal_from_fov(W, 57.7), g.focal_from_fov(H, 44.6)
 UC, VC = W / 2, H / 2
 
@@ -48,8 +51,8 @@ def ground_of(u, v, h, th, fu=FU, fv=FV, uc=UC, vc=VC):
     return np.stack([t * (np.cos(th) - a * np.sin(th)), -t * b], -1)
 
 
-def people(rng, h, th, n, head_sd=0.07, px=1.0, head_mean=1.75):
-    """``n`` people standing in view: image feet uniform below the horizon, heads ``1.75 ± head_sd``."""
+def people(rng, h, th, n, head_sd=0.07, px=1.0, head_mean=HEAD_MEAN):
+    """``n`` people standing in view: image feet uniform below the horizon, heads ``head_mean ± head_sd``."""
     v_hor = VC - FV * math.tan(th)
     v0 = max(v_hor + 0.1 * H, 0.0)
     u = rng.uniform(0, W - 1, n)
@@ -112,7 +115,7 @@ def correlated_cameras(rng, B, G, n, jitter_deg=2.0, jitter_logh=0.05, offset_sd
     ths = np.radians(rng.uniform(10.0, 65.0, B))
     th_i = (ths[:, None] + np.radians(jitter_deg) * rng.standard_normal((B, G)))[..., None]
     h_i = (hs[:, None] * np.exp(jitter_logh * rng.standard_normal((B, G))))[..., None]
-    hh = 1.75 + offset_sd * rng.standard_normal((B, G, 1)) + 0.07 * rng.standard_normal((B, G, n))
+    hh = HEAD_MEAN + offset_sd * rng.standard_normal((B, G, 1)) + 0.07 * rng.standard_normal((B, G, n))
     v0 = np.maximum(VC - FV * np.tan(th_i) + 0.1 * H, 0.0)
     u = rng.uniform(0, W - 1, (B, G, n))
     v = v0 + (H - 1 - v0) * rng.uniform(0, 1, (B, G, n))
@@ -281,6 +284,24 @@ def test_predict_heads_matches_the_reference():
     want = project(np.array([10.0, 20.0]), np.array([1.0, -3.0]), 1.75, h, th)
     got = g.predict_heads(c, torch.tensor(feet), head_height=1.75).numpy()
     np.testing.assert_allclose(got, want, atol=1e-9)
+    # A calibration without a head height (ground points) predicts head centres at 1.60 m.
+    want = project(np.array([10.0, 20.0]), np.array([1.0, -3.0]), HEAD_MEAN, h, th)
+    np.testing.assert_allclose(g.predict_heads(c, torch.tensor(feet)).numpy(), want, atol=1e-9)
+
+
+def test_default_head_height_is_the_head_centre():
+    # One definition of the head-height priors: head centres (the CityUHK-X annotation, the synthetic
+    # scenes' head points) 1.60 m, tops of heads (person boxes) 1.70 m; the fit's default is the former.
+    assert (g.HEAD_CENTRE_HEIGHT_M, g.HEAD_TOP_HEIGHT_M) == (1.60, 1.70)
+    head, feet = people(np.random.default_rng(6), 6.5, math.radians(28), 30, head_sd=0.0, px=0.0)
+    c = g.calibrate_head_feet(torch.tensor(head), torch.tensor(feet), FU, FV, UC, VC)
+    assert c.head_height == 1.60 and c.to_dict()["head_height_m"] == 1.60
+    assert c.height == pytest.approx(6.5, rel=1e-6)  # the old default 1.75 gave 6.5 · 1.75 / 1.60
+    # The paper's 1.75 m convention: the same pitch, the height scaled by exactly 1.75 / 1.60.
+    kw = {"head_height": 1.75, "head_height_sd": 0.07 * 1.75 / 1.60}
+    d = g.calibrate_head_feet(torch.tensor(head), torch.tensor(feet), FU, FV, UC, VC, **kw)
+    assert d.height == pytest.approx(6.5 * 1.75 / 1.60, rel=1e-6)
+    assert d.pitch == pytest.approx(c.pitch, abs=1e-7)
 
 
 # -- ground points ------------------------------------------------------------------------------

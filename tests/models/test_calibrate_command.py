@@ -142,7 +142,7 @@ def test_head_feet_on_a_real_scene(tmp_path, scene_subset, capsys):
     d = json.loads(out.read_text())
     assert KEYS <= d.keys()
     assert d["format"] == "sdca-calibration/1" and d["method"] == "head-feet"
-    assert d["image_size"] == [1536, 2048] and d["head_height_m"] == 1.75
+    assert d["image_size"] == [1536, 2048] and d["head_height_m"] == 1.60  # head centres by default
     assert d["fu"] == pytest.approx(g.focal_from_fov(2048, 57.7)) and d["uc"] == 1024
     assert d["n_pairs"] == read_pairs_csv(path).n and 0 < d["n_inliers"] <= d["n_pairs"]
     assert 0.5 < d["height_m"] < 100 and 0 < d["pitch_deg"] < 90
@@ -158,6 +158,47 @@ def test_head_feet_on_a_real_scene(tmp_path, scene_subset, capsys):
     png = out.with_suffix(".png")
     assert png.exists() and io.imread(png).ndim == 3
     assert "height" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_calibrate_and_analyze_self_calibrate_agree_by_default(tmp_path, capsys):
+    # One head-height prior for head/feet points (head centres, 1.60 m): sdca calibrate head-feet and
+    # sdca analyze --points --self-calibrate fit the same camera from the same plain CSV by default (they
+    # used to assume 1.75 m and 1.60 m: heights in the ratio 1.75 / 1.60).
+    rng = np.random.default_rng(14)
+    H, W = 384, 512
+    fu, fv = W / (2 * math.tan(math.radians(57.7) / 2)), H / (2 * math.tan(math.radians(44.6) / 2))
+    h, th = 6.0, math.radians(30.0)
+    s, c = math.sin(th), math.cos(th)
+
+    def project(x, y, z):  # the pinhole model of docs/geometry.md, in numpy
+        X, Y, Z = -y, -x * s + (h - z) * c, x * c + (h - z) * s
+        return np.stack([fu * X / Z + W / 2, fv * Y / Z + H / 2], -1)
+
+    n = 36
+    x, y = rng.uniform(7.0, 20.0, n), rng.uniform(-3.0, 3.0, n)
+    head = project(x, y, 1.60 + 0.07 * rng.standard_normal(n)) + 0.5 * rng.standard_normal((n, 2))
+    feet = project(x, y, 0.0) + 0.5 * rng.standard_normal((n, 2))
+    lines = ["image,head_u,head_v,feet_u,feet_v"]
+    rows = np.concatenate([head, feet], 1)
+    lines += [f"f{k % 6}.png," + ",".join(f"{q:.4f}" for q in r) for k, r in enumerate(rows)]
+    src = write(tmp_path / "hf.csv", "\n".join(lines) + "\n")
+    size = ["--image-size", str(H), str(W)]
+    assert main(["calibrate", "head-feet", str(src), *size, "--out", str(tmp_path / "c.json")]) == 0
+    out = tmp_path / "analysis"
+    argv = ["analyze", "--points", str(src), "--self-calibrate", *size, "--pictures", "0", "--quiet"]
+    assert main([*argv, "--out", str(out)]) == 0
+    capsys.readouterr()
+    a = json.loads((tmp_path / "c.json").read_text())
+    b = json.loads((out / "calibration.json").read_text())
+    assert a["head_height_m"] == b["head_height_m"] == 1.60
+    for key in ("height_m", "pitch_deg", "height_sd_m", "pitch_sd_deg", "correlation", "rms_px", "fu", "fv"):
+        assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-12), key
+    assert (a["n_pairs"], a["n_inliers"]) == (b["n_pairs"], b["n_inliers"]) and a["n_pairs"] == n
+    assert a["height_m"] == pytest.approx(h, rel=0.05) and a["pitch_deg"] == pytest.approx(30.0, abs=1.0)
+    with pytest.raises(SystemExit):
+        main(["calibrate", "head-feet", "--help"])
+    assert "default 1.60: head centres" in " ".join(capsys.readouterr().out.split())
 
 
 def test_head_feet_bad_input_exits_2(tmp_path, scene_subset, capsys):

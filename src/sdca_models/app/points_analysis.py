@@ -21,11 +21,13 @@ import numpy as np
 import torch
 
 import sdca_geom as g
+from sdca_geom import HEAD_CENTRE_HEIGHT_M, HEAD_TOP_HEIGHT_M
 from sdca_models.app.cli import UsageError
 
 __all__ = [
     "HEAD_CENTRE_HEIGHT_M",
     "HEAD_HEIGHT_SD_M",
+    "HEAD_TOP_HEIGHT_M",
     "STATURE_M",
     "PointsResult",
     "analyze_points",
@@ -36,10 +38,11 @@ __all__ = [
     "self_calibrate",
 ]
 
-#: Top of the head above the ground (the top centre of a person box): mean adult stature, metres.
-STATURE_M = 1.70
-#: Head centre above the ground (the CityUHK-X head annotation): stature less a head radius of ~0.11 m.
-HEAD_CENTRE_HEIGHT_M = 1.60
+# The head-height priors are defined once, in sdca_geom.calibration: HEAD_TOP_HEIGHT_M (1.70 m, the top
+# centre of a person box: mean adult stature) and HEAD_CENTRE_HEIGHT_M (1.60 m, the CityUHK-X head
+# annotation: stature less a head radius; also sdca calibrate head-feet's default), imported above.
+#: Alias of :data:`sdca_geom.HEAD_TOP_HEIGHT_M` (the name this module used first).
+STATURE_M = HEAD_TOP_HEIGHT_M
 #: Prior spread of people's head heights (either prior), metres.
 HEAD_HEIGHT_SD_M = 0.07
 #: Below this many people the self-calibration warns (pitch scatters by degrees, issue 18's measurement).

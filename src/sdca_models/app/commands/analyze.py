@@ -734,6 +734,8 @@ image,head_u,head_v,feet_u,feet_v; see docs/application.md.
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from sdca_geom.calibration import HEAD_CENTRE_HEIGHT_M, HEAD_TOP_HEIGHT_M  # the help text's defaults
+
     p = sub.add_parser(
         "analyze",
         help="assess social distancing in camera images (a trained BEV-Net, or your own detections)",
@@ -780,8 +782,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--head-height",
         type=float,
-        help=f"with --self-calibrate: height of the head points in metres (default {1.70} for the tops of "
-        f"boxes, {1.60} for head centres)",
+        help=f"with --self-calibrate: height of the head points in metres (default {HEAD_TOP_HEIGHT_M:g} "
+        f"for the tops of boxes, {HEAD_CENTRE_HEIGHT_M:g} for head centres)",
     )
     p.add_argument(
         "--head-height-sd", type=float, default=0.07, help="spread of people's head heights, m (0.07)"

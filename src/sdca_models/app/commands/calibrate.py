@@ -495,7 +495,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     hf.add_argument("pairs", metavar="PAIRS.csv")
     _common(hf)
-    hf.add_argument("--head-height", type=float, default=1.75, help="assumed head height, metres (1.75)")
+    from sdca_geom.calibration import HEAD_CENTRE_HEIGHT_M  # the one definition, shared with sdca analyze
+
+    hf.add_argument(
+        "--head-height",
+        type=float,
+        default=HEAD_CENTRE_HEIGHT_M,
+        help="height of the annotated head points above the ground, metres (default "
+        f"{HEAD_CENTRE_HEIGHT_M:.2f}: head centres; 1.75 for the paper's pedestrian-height convention)",
+    )
     hf.add_argument(
         "--head-height-sd", type=float, default=0.07, help="spread of people's head heights, metres (0.07)"
     )
