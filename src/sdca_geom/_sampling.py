@@ -192,7 +192,9 @@ def _workspace(shape: tuple[int, ...], like: Tensor) -> Tensor | None:
         and torch._C._storage_Use_Count(kept.untyped_storage()._cdata) <= 2
     ):
         return kept
-    kept = _workspaces.table = torch.empty(shape, dtype=like.dtype, device=like.device)
+    # An ordinary tensor even when first made in inference mode: later calls write into it outside it.
+    with torch.inference_mode(False):
+        kept = _workspaces.table = torch.empty(shape, dtype=like.dtype, device=like.device)
     return kept
 
 

@@ -379,6 +379,24 @@ class TestBevWarp:
         torch.testing.assert_close(h1.grad, hr.grad, atol=1e-8, rtol=1e-8)
         S_._release_workspaces()
 
+    def test_table_workspace_made_in_inference_mode_serves_autograd(self, monkeypatch):
+        # The kept table is written into by later calls: first made under inference_mode it must still
+        # be an ordinary tensor (an inference tensor refuses in-place writes outside inference mode).
+        monkeypatch.setattr(S_, "_WORKSPACE_MIN_BYTES", 1)
+        S_._release_workspaces()
+        f = torch.randn(2, 16, 12, 16, dtype=f64)
+        cam = _cam(2, scale=1 / 32)
+        with torch.inference_mode():
+            a = g.bev_warp(f, **cam)
+        x = f.clone().requires_grad_()
+        b = g.bev_warp(x, **cam)
+        b.sum().backward()
+        assert torch.equal(a, b.detach()) and torch.isfinite(x.grad).all()
+        torch.testing.assert_close(
+            b.detach(), reference_bev_warp(f, *cam.values(), 8.0, 6.0, (0.0,), (12, 16)), atol=1e-10, rtol=0
+        )
+        S_._release_workspaces()
+
     def test_nchw_input_in_inference_mode(self):
         f = torch.randn(4, 16, 12, 16)
         cam = _cam(4, dtype=torch.float32, scale=1 / 32)
