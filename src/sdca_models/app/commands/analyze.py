@@ -159,6 +159,7 @@ def _check_args(args: argparse.Namespace) -> None:
         if args.checkpoint is not None:
             raise UsageError(f"--checkpoint: {flag} analyses people without a model; leave it out")
         if args.detector is not None:
+            hog_upscale(args.hog_upscale, HOG_AUTO_ROWS)  # refuse a bad factor before reading anything
             if not args.images:
                 raise UsageError("--detector: give the images (or the video) to detect people in")
             if not sources:  # no pose given: calibrate from the detected people
@@ -458,11 +459,31 @@ def _resolve_size(args: argparse.Namespace, size):
     return size
 
 
-def _detect(img, path):
+#: ``--hog-upscale auto`` enlarges an image to about this many rows (never more than 3×): HOG's window
+#: finds people of roughly 100 px and up, and the recall measured on the synthetic scenes
+#: (docs/application.md) rises from 4 % at 1× to 34 % at 3× on 384-row images.
+HOG_AUTO_ROWS = 1152
+HOG_AUTO_MAX = 3.0
+
+
+def hog_upscale(option: str, image_rows: int) -> float:
+    """The HOG detector's upscale factor: ``"auto"`` → ``clip(HOG_AUTO_ROWS / rows, 1, HOG_AUTO_MAX)``."""
+    if option == "auto":
+        return float(min(max(HOG_AUTO_ROWS / image_rows, 1.0), HOG_AUTO_MAX))
+    try:
+        value = float(option)
+    except ValueError:
+        value = float("nan")
+    if not (1.0 <= value <= 8.0):
+        raise UsageError(f"--hog-upscale: expected 'auto' or a factor from 1 to 8, got {option!r}")
+    return value
+
+
+def _detect(img, path, upscale: str = "auto"):
     from sdca_models.app.detectors.hog import detect_people
 
     try:
-        return detect_people(img)
+        return detect_people(img, upscale=hog_upscale(upscale, img.shape[0]))
     except ImportError as exc:
         raise UsageError(f"--detector hog: {exc}") from None
     except ValueError as exc:
@@ -511,7 +532,7 @@ def _inputs_from_detector(args: argparse.Namespace):
     size = None
     for name, img, t in tqdm(items(), desc="detect", disable=args.quiet, leave=False):
         size = _same_size(size, img, name, names[0] if names else name)
-        b = _detect(img, name)
+        b = _detect(img, name, args.hog_upscale)
         boxes.append(np.asarray(b, dtype=np.float64).reshape(-1, 5))
         image += [len(names)] * len(b)
         names.append(name)
@@ -762,6 +783,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=["hog"],
         help="detect people with OpenCV's HOG detector (the [detect] extra), then as --points boxes; "
         "self-calibrates when no pose is given",
+    )
+    p.add_argument(
+        "--hog-upscale",
+        default="auto",
+        metavar="FACTOR",
+        help="with --detector hog: enlarge each image by FACTOR before detecting (1-8; default auto: to "
+        f"about {HOG_AUTO_ROWS} rows, at most {HOG_AUTO_MAX:g}x — small people are missed otherwise)",
     )
     p.add_argument(
         "--every",
