@@ -11,8 +11,9 @@ The rows (issue 15):
   predicted pose, IV-Net head and feet) use that protocol's ``bevnet`` run.
 
 **Budget.** ``budget`` minutes of training wall time, split equally over the runs (12 with the five
-ablations): each run gets ``runtime.max_minutes = budget / runs`` and stops there with a checkpoint (or
-earlier when its stages end). Evaluation is not counted. The recipe is a training config (``--config``);
+ablations): each run gets ``runtime.max_minutes = budget / runs`` and stops with a checkpoint at the end
+of the first step past it (so the total may exceed the budget by up to a step per run), or earlier when
+its stages end. Evaluation is not counted. The recipe is a training config (``--config``);
 the default, :func:`study_recipe`, is the acceptance run's (``configs/acceptance-small.toml``): 5 epochs of
 pretraining, 1 epoch of the BEV branch with the GT pose, then joint training that the budget ends.
 
