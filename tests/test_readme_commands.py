@@ -40,7 +40,8 @@ TINY: dict[str, list[str]] = {
     "train": _TRAIN,
     "evaluate": ["--max-images", "4"],
     "model-info": [],
-    "analyze": ["--size", "64", "96"],
+    "analyze": ["--size", "64", "96", "--pictures", "1", "--quiet"],
+    "calibrate": ["--image-size", "64", "96", "--quiet"],
 }
 
 
@@ -68,21 +69,30 @@ def _subcommand(argv: list[str]) -> str:
 def test_every_readme_command_has_tiny_settings():
     subs = {_subcommand(shlex.split(c)) for c in readme_commands()}
     assert subs <= set(TINY), f"README commands without tiny settings in TINY: {sorted(subs - set(TINY))}"
-    assert {"demo", "synth", "train", "evaluate", "analyze"} <= subs
+    assert {"demo", "synth", "train", "evaluate", "analyze", "calibrate"} <= subs
 
 
 def _user_files(cwd: Path) -> None:
-    """What a reader brings: camera images (a synthetic scene's image) and a checkpoint copied as best.pt."""
+    """What a reader brings: camera images (synthetic scene images), the head/feet points of their people
+    (``heads_feet.csv``), their own feet detections (``people.csv``), a checkpoint copied as best.pt."""
     from PIL import Image
 
     from sdca_models.data import CityUHKBEV
 
     data = CityUHKBEV(cwd / "data/synth-small")
-    image = data[0]["image"]
-    rgb = (image - image.amin()) / (image.amax() - image.amin() + 1e-12)
-    pixels = (rgb.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-    for name in ("cam1.jpg", "cam2.jpg"):
-        Image.fromarray(pixels).save(cwd / name)
+    heads_feet, people = ["image,head_u,head_v,feet_u,feet_v"], ["image,u,v"]
+    for k in range(6):
+        item = data[k]
+        pairs = zip(item["head_points"].tolist(), item["feet_points"].tolist(), strict=True)
+        for (hu, hv), (fu, fv) in pairs:
+            heads_feet.append(f"img{k},{hu},{hv},{fu},{fv}")
+            people.append(f"img{k},{fu},{fv}")
+    (cwd / "heads_feet.csv").write_text("\n".join(heads_feet) + "\n")
+    (cwd / "people.csv").write_text("\n".join(people) + "\n")
+    for k, name in enumerate(("cam1.jpg", "cam2.jpg")):
+        image = data[k]["image"]
+        rgb = (image - image.amin()) / (image.amax() - image.amin() + 1e-12)
+        Image.fromarray((rgb.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(cwd / name)
     if (cwd / "runs/bevnet-small/best.pt").exists():
         shutil.copy(cwd / "runs/bevnet-small/best.pt", cwd / "best.pt")
 
@@ -96,7 +106,7 @@ def test_readme_commands_run_in_order(tmp_path):
     made_inputs = False
     for command in readme_commands():
         argv = shlex.split(command)
-        if not made_inputs and any(a.endswith(".jpg") for a in argv):
+        if not made_inputs and any(a.endswith((".jpg", ".csv")) for a in argv):
             _user_files(tmp_path)
             made_inputs = True
         argv = argv + TINY[_subcommand(argv)]
