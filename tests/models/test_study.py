@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from sdca_models.app.cli import main as cli_main
+from sdca_models.app.detectors.baseline import APP_BASELINES
 from sdca_models.app.study import PROTOCOLS, StudyResult, bevnet_rows, study_json, study_markdown
 from sdca_models.evaluation.baselines import BASELINES
 from sdca_models.network.bevnet import ABLATIONS
@@ -127,7 +128,7 @@ class TestStudy:
         assert set(data) == {"rows", "machine", "command", "minutes"}
         assert data["command"].startswith("sdca study --data ") and "--budget 0.02" in data["command"]
         assert isinstance(data["machine"], str) and data["minutes"] > 0
-        names = [*BASELINES, "bevnet", "bevnet-feet-only"]
+        names = [*BASELINES, *APP_BASELINES, "bevnet", "bevnet-feet-only"]  # det-hog: the real detector
         splits = json.loads((study_data / "splits.json").read_text())
         for p in PROTOCOLS:
             rows = [r for r in data["rows"] if r["protocol"] == p]

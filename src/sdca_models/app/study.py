@@ -319,6 +319,7 @@ def run_study(
     """
     from tqdm import tqdm
 
+    from sdca_models.app.detectors.baseline import APP_BASELINES, det_hog_predictor
     from sdca_models.data import CityUHKBEV
     from sdca_models.evaluation.baselines import BASELINES, MODEL_BASELINES
     from sdca_models.evaluation.evaluate import baseline_predictor, evaluate, model_predictor, write_report
@@ -347,14 +348,16 @@ def run_study(
     t1 = time.perf_counter()
     ecfg = EvalConfig()
     eval_device = str(resolve_device(device))
-    jobs = [(p, n) for p in PROTOCOLS for n in [*BASELINES, *names]]
+    # The application room's baselines (det-hog: a real detector) join the evaluation room's.
+    baselines = [*BASELINES, *APP_BASELINES]
+    jobs = [(p, n) for p in PROTOCOLS for n in [*baselines, *names]]
     bar = tqdm(total=len(jobs), desc="study: evaluate", disable=not progress)
     for p in PROTOCOLS:
         ds = CityUHKBEV(data, split="test", protocol=p)
         if len(ds) == 0:
             raise ValueError(f"{data}: the {p!r} protocol's test part holds no image")
         models: dict[str, tuple[Any, dict[str, Any], str]] = {}
-        for n in [*BASELINES, *names]:
+        for n in [*baselines, *names]:
             bar.set_postfix_str(f"{p}/{n}")
             folder = out / "eval" / p / n
             model = ckpt = None
@@ -371,12 +374,14 @@ def run_study(
                 from sdca_models.app.cli import checkpoint_magnification
 
                 mag = checkpoint_magnification(ckpt) if ckpt is not None else 100.0
-                if n.startswith("bevnet"):
-                    predictor = model_predictor(model, magnification=mag)
-                else:
-                    opts = {"magnification": mag} if n in MODEL_BASELINES else {}
-                    predictor = baseline_predictor(n, model, **opts)
                 try:
+                    if n.startswith("bevnet"):
+                        predictor = model_predictor(model, magnification=mag)
+                    elif n == "det-hog":
+                        predictor = det_hog_predictor()
+                    else:
+                        opts = {"magnification": mag} if n in MODEL_BASELINES else {}
+                        predictor = baseline_predictor(n, model, **opts)
                     res = evaluate(predictor, ds, name=n, cfg=ecfg, progress=progress)
                 except ImportError as exc:  # an optional extra (OpenCV for det-hog) is missing
                     result.skipped.append(f"{p}/{n}: not run: {exc}")
