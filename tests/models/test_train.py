@@ -81,7 +81,7 @@ class TestConfig:
         assert config_to_dict(cfg)["loss"] == config_to_dict(TrainConfig())["loss"]
         assert (cfg.optim.lr, cfg.optim.gamma, cfg.data.batch_size) == (8e-4, 0.98, 8)
 
-    @pytest.mark.parametrize("name", ["bevnet-small.toml", "acceptance-small.toml"])
+    @pytest.mark.parametrize("name", ["bevnet-small.toml", "acceptance-small.toml", "bevnet-shipped.toml"])
     def test_shipped_configs_load(self, name):
         cfg = load_config(REPO / "configs" / name)
         assert cfg.model.preset == "bevnet-small"
