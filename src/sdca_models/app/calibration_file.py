@@ -84,6 +84,26 @@ def _open_csv(path: Path):
         raise UsageError(f"{path}: cannot open the CSV: {exc.strerror or exc}") from None
 
 
+def _csv_reader(fh) -> tuple[csv.DictReader, list[str]]:
+    """A ``DictReader`` whose header names are stripped, and those names."""
+    reader = csv.DictReader(fh)
+    cols = [c.strip() for c in (reader.fieldnames or [])]
+    reader.fieldnames = cols
+    return reader, cols
+
+
+def _csv_rows(reader: csv.DictReader, cols: list[str], path: Path):
+    """``(line, row)`` of each data row; a short or long row and malformed CSV are one-line errors."""
+    try:
+        for row in reader:
+            line = reader.line_num
+            if None in row or any(v is None for v in row.values()):
+                raise UsageError(f"{path}, line {line}: expected {len(cols)} fields")
+            yield line, row
+    except csv.Error as exc:
+        raise UsageError(f"{path}, line {reader.line_num}: malformed CSV: {exc}") from None
+
+
 def _number(text: str | None, path: Path, line: int, column: str) -> float:
     try:
         v = float((text or "").strip())
@@ -123,9 +143,7 @@ def read_pairs_csv(path: str | os.PathLike, all_types: bool = False) -> Pairs:
     index: dict[str, int] = {}
     skipped = 0
     with _open_csv(path) as fh:
-        reader = csv.DictReader(fh)
-        cols = [c.strip() for c in (reader.fieldnames or [])]
-        reader.fieldnames = cols
+        reader, cols = _csv_reader(fh)
         if all(c in cols for c in CITYUHK_COLUMNS):
             kind = "cityuhk"
         elif all(c in cols for c in PLAIN_COLUMNS):
@@ -135,45 +153,39 @@ def read_pairs_csv(path: str | os.PathLike, all_types: bool = False) -> Pairs:
                 f"{path}, line 1: expected the CityUHK-X-BEV columns {','.join(CITYUHK_COLUMNS)} or the "
                 f"plain columns {','.join(PLAIN_COLUMNS)}; header is {','.join(cols) or '(empty)'}"
             )
-        try:
-            for row in reader:
-                line = reader.line_num
-                if None in row or any(v is None for v in row.values()):
-                    raise UsageError(f"{path}, line {line}: expected {len(cols)} fields")
-                if kind == "cityuhk":
-                    name = row["source"].strip()
-                    hr, hc = _tuple(row["head"], path, line, "head")
-                    fr, fc = _tuple(row["feet"], path, line, "feet")
-                    h, f = (hc, hr), (fc, fr)
-                else:
-                    name = row["image"].strip()
-                    h = (
-                        _number(row["head_u"], path, line, "head_u"),
-                        _number(row["head_v"], path, line, "head_v"),
+        for line, row in _csv_rows(reader, cols, path):
+            if kind == "cityuhk":
+                name = row["source"].strip()
+                hr, hc = _tuple(row["head"], path, line, "head")
+                fr, fc = _tuple(row["feet"], path, line, "feet")
+                h, f = (hc, hr), (fc, fr)
+            else:
+                name = row["image"].strip()
+                h = (
+                    _number(row["head_u"], path, line, "head_u"),
+                    _number(row["head_v"], path, line, "head_v"),
+                )
+                f = (
+                    _number(row["feet_u"], path, line, "feet_u"),
+                    _number(row["feet_v"], path, line, "feet_v"),
+                )
+            if not name:
+                col = "source" if kind == "cityuhk" else "image"
+                raise UsageError(f"{path}, line {line}: column {col!r} is empty")
+            if "type" in row:
+                t = (row["type"] or "").strip().lower()
+                if t not in _TYPES:
+                    raise UsageError(
+                        f"{path}, line {line}: column 'type' must be 'Valid' or 'Estimation', "
+                        f"got {row['type']!r}"
                     )
-                    f = (
-                        _number(row["feet_u"], path, line, "feet_u"),
-                        _number(row["feet_v"], path, line, "feet_v"),
-                    )
-                if not name:
-                    col = "source" if kind == "cityuhk" else "image"
-                    raise UsageError(f"{path}, line {line}: column {col!r} is empty")
-                if "type" in row:
-                    t = (row["type"] or "").strip().lower()
-                    if t not in _TYPES:
-                        raise UsageError(
-                            f"{path}, line {line}: column 'type' must be 'Valid' or 'Estimation', "
-                            f"got {row['type']!r}"
-                        )
-                    if not _TYPES[t] and not all_types:
-                        skipped += 1
-                        continue
-                heads.append(h)
-                feet.append(f)
-                images.append(index.setdefault(name, len(index)))
-                lines.append(line)
-        except csv.Error as exc:
-            raise UsageError(f"{path}, line {reader.line_num}: malformed CSV: {exc}") from None
+                if not _TYPES[t] and not all_types:
+                    skipped += 1
+                    continue
+            heads.append(h)
+            feet.append(f)
+            images.append(index.setdefault(name, len(index)))
+            lines.append(line)
     if not heads:
         more = f" ({skipped} Estimation rows skipped; --all-types includes them)" if skipped else ""
         raise UsageError(f"{path}: no head/feet pairs{more}")
@@ -197,26 +209,18 @@ def read_ground_points_csv(path: str | os.PathLike) -> GroundPoints:
     path = Path(path)
     uv, xy, lines = [], [], []
     with _open_csv(path) as fh:
-        reader = csv.DictReader(fh)
-        cols = [c.strip() for c in (reader.fieldnames or [])]
-        reader.fieldnames = cols
+        reader, cols = _csv_reader(fh)
         missing = [c for c in POINT_COLUMNS if c not in cols]
         if missing:
             raise UsageError(
                 f"{path}, line 1: missing column(s) {','.join(missing)}; expected {','.join(POINT_COLUMNS)}, "
                 f"header is {','.join(cols) or '(empty)'}"
             )
-        try:
-            for row in reader:
-                line = reader.line_num
-                if None in row or any(v is None for v in row.values()):
-                    raise UsageError(f"{path}, line {line}: expected {len(cols)} fields")
-                u, v, x, y = (_number(row[c], path, line, c) for c in POINT_COLUMNS)
-                uv.append((u, v))
-                xy.append((x, y))
-                lines.append(line)
-        except csv.Error as exc:
-            raise UsageError(f"{path}, line {reader.line_num}: malformed CSV: {exc}") from None
+        for line, row in _csv_rows(reader, cols, path):
+            u, v, x, y = (_number(row[c], path, line, c) for c in POINT_COLUMNS)
+            uv.append((u, v))
+            xy.append((x, y))
+            lines.append(line)
     return GroundPoints(
         uv=np.asarray(uv, dtype=np.float64).reshape(-1, 2),
         xy=np.asarray(xy, dtype=np.float64).reshape(-1, 2),
