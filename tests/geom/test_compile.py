@@ -117,6 +117,12 @@ def test_value_checks_stay_in_the_graph_and_obey_the_switch():
         assert float(compiled(-good)) < 0
 
 
+@pytest.mark.xfail(
+    torch.backends.cpu.get_cpu_capability() == "AVX2",
+    reason="upstream: Inductor's AVX2 float64 code returns NaN for risk_map once the in-graph assert is "
+    "there (checks off: exact); docs/upstream-issues.md",
+    strict=False,
+)
 def test_inductor_keeps_the_value_checks():
     def fn(bev_map, s):
         return g.risk_map(bev_map, s)
