@@ -33,6 +33,7 @@ def demo_run(tmp_path_factory):
             "128",
             "--pictures",
             "1",
+            "--no-model",
             "--quiet",
         ]
     )
@@ -340,7 +341,8 @@ DEMO_MISTAKES = {
     "NaN pitch": (["--pitch", "nan"], "--pitch"),
     "pitch above 90": (["--pitch", "120"], "--pitch"),
     "negative pictures": (["--pictures", "-1"], "--pictures"),
-    "predicted pose without a model": (["--predicted-pose"], "--predicted-pose"),
+    "predicted pose without a model": (["--predicted-pose", "--no-model"], "--predicted-pose"),
+    "no model and a checkpoint": (["--no-model", "--checkpoint", "{tmp}/none.pt"], "--no-model"),
     "missing checkpoint": (["--checkpoint", "{tmp}/none.pt"], "--checkpoint"),
     "garbage checkpoint": (["--checkpoint", "{tmp}/garbage.pt"], "--checkpoint"),
     "out is a file": (["--out", "{tmp}/a_file"], "--out"),

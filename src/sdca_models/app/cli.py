@@ -115,12 +115,37 @@ def load_model(flag: str, path: str | os.PathLike, device: str = "cpu"):
     return model, ckpt
 
 
+def load_shipped(flag: str = "--checkpoint"):
+    """The shipped BEV-Net (:func:`sdca_models.app.shipped.load_shipped_model`, SHA-256 checked), with a
+    :class:`UsageError` naming the file when it is missing or damaged: ``(model, checkpoint)``."""
+    from sdca_models.app.shipped import load_shipped_model
+    from sdca_models.training.checkpoint import CheckpointError
+
+    try:
+        return load_shipped_model()
+    except CheckpointError as exc:
+        raise UsageError(f"{flag} not given, so the shipped model: {exc}") from None
+
+
 def checkpoint_magnification(ckpt: dict) -> float:
     """The heatmap magnification ``m`` (paper §4.4) a checkpoint's model was trained with: its config's
     ``loss.magnification``, or :data:`sdca_models.network.losses.MAGNIFICATION` when it stores none."""
     from sdca_models.network.losses import MAGNIFICATION
 
     return float(ckpt.get("config", {}).get("loss", {}).get("magnification", MAGNIFICATION))
+
+
+#: The image size a model runs at when its checkpoint records none.
+DEFAULT_MODEL_SIZE = (384, 512)
+
+
+def model_image_size(ckpt: dict) -> tuple[int, int] | None:
+    """The image size ``(H, W)`` a checkpoint's model was trained at, from its run's ``[synth]`` table, or
+    None when the checkpoint does not record one."""
+    size = (ckpt.get("config") or {}).get("synth", {}).get("image_size")
+    if isinstance(size, (list, tuple)) and len(size) == 2 and all(isinstance(v, int) for v in size):
+        return int(size[0]), int(size[1])
+    return None
 
 
 #: Subcommand modules under ``sdca_models.app.commands``; each defines ``register(subparsers)`` that adds

@@ -1,8 +1,10 @@
-"""``sdca analyze IMAGE... --checkpoint CKPT``: social-distancing analysis of camera images.
+"""``sdca analyze IMAGE... [--checkpoint CKPT]``: social-distancing analysis of camera images.
 
-For public-health readers with their own camera images: a trained BEV-Net predicts the camera pose (or
-takes it from ``--height``/``--pitch``) and the BEV map of people; the analysis reports people in metres,
-pairs closer than the safe distance, local and global risk and compliance shares, as pictures
+For public-health readers with their own camera images: a trained BEV-Net (``--checkpoint``, else the shipped
+one, trained on synthetic scenes: it says so once) predicts the camera pose (or takes it from
+``--height``/``--pitch`` or ``--calibration``) and the BEV map of people; or the people come from the
+user's detections (``--points``) or OpenCV's HOG detector (``--detector hog``). The analysis reports people
+in metres, pairs closer than the safe distance, local and global risk and compliance shares, as pictures
 (``pictures/*.png``), ``report.md``, ``summary.json``, ``images.json``, ``people.csv`` and ``pairs.csv``.
 
 ``images.json`` lists at most :data:`sdca_models.app.analytics.MAX_JSON_PAIRS` violating pairs per image
@@ -17,12 +19,15 @@ import argparse
 import math
 
 from sdca_models.app.cli import (
+    DEFAULT_MODEL_SIZE,
     UsageError,
     check_count,
     check_number,
     check_out_dir,
     checkpoint_magnification,
     load_model,
+    load_shipped,
+    model_image_size,
 )
 
 #: Errors that reading an image may raise for a file that is not a readable image (PIL, imageio).
@@ -181,18 +186,15 @@ def _check_args(args: argparse.Namespace) -> None:
                 raise UsageError(f"{flag}: only with --points (the model runs at --size)")
         if not args.images:
             raise UsageError("give one or more images (or --points PEOPLE.csv)")
-        if args.checkpoint is None:
-            raise UsageError(
-                "--checkpoint: a BEV-Net checkpoint is needed to analyse images without --points"
-            )
         from sdca_models.network.bevnet import STRIDE
 
-        H, W = args.size
-        if H < 4 * STRIDE or W < 4 * STRIDE or H % STRIDE or W % STRIDE:
-            raise UsageError(
-                f"--size: expected H W as multiples of {STRIDE}, at least {4 * STRIDE}, got {H} {W}"
-            )
-        if not Path(args.checkpoint).is_file():
+        if args.size is not None:
+            H, W = args.size
+            if H < 4 * STRIDE or W < 4 * STRIDE or H % STRIDE or W % STRIDE:
+                raise UsageError(
+                    f"--size: expected H W as multiples of {STRIDE}, at least {4 * STRIDE}, got {H} {W}"
+                )
+        if args.checkpoint is not None and not Path(args.checkpoint).is_file():
             raise UsageError(f"--checkpoint: {args.checkpoint}: no such checkpoint file")
     if args.head_height is not None and not args.self_calibrate:
         raise UsageError("--head-height: only with --self-calibrate (the prior of the self-calibration)")
@@ -292,6 +294,7 @@ def _write_reports(
 
 
 def _run_model(args: argparse.Namespace) -> int:
+    import sys
     from pathlib import Path
 
     import torch
@@ -304,10 +307,21 @@ def _run_model(args: argparse.Namespace) -> int:
     from sdca_models.network.bevnet import density
 
     cal = _load_calibration(args) if args.calibration is not None else None
-    model, ckpt = load_model("--checkpoint", args.checkpoint)
+    if args.checkpoint is not None:
+        model, ckpt = load_model("--checkpoint", args.checkpoint)
+        model_name = f"BEV-Net {Path(args.checkpoint).name}"
+        notes = []
+    else:  # no model of the user's: the one that ships, and plainly what it is
+        from sdca_models.app.shipped import SYNTHETIC_NOTE
+
+        model, ckpt = load_shipped()
+        model_name = "the shipped BEV-Net (trained on synthetic scenes)"
+        notes = [SYNTHETIC_NOTE]
+        if not args.quiet:
+            print(f"sdca analyze: note: {SYNTHETIC_NOTE}", file=sys.stderr)
     model.eval()
     magnification = checkpoint_magnification(ckpt)
-    H, W = args.size
+    H, W = args.size if args.size is not None else (model_image_size(ckpt) or DEFAULT_MODEL_SIZE)
     mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(3, 1, 1)
     fu, fv, uc, vc = _intrinsics(args, (H, W))
@@ -367,8 +381,8 @@ def _run_model(args: argparse.Namespace) -> int:
     header = [
         "# sdca analyze",
         "",
-        f"{len(reports)} images, BEV-Net {Path(args.checkpoint).name}, {how}, "
-        f"safe distance {args.safe_distance:g} m.",
+        f"{len(reports)} images, {model_name} at {H}x{W}, {how}, safe distance {args.safe_distance:g} m.",
+        *[f"\n**Note:** {n}." for n in notes],
     ]
     warnings = [f"{Path(args.calibration).name}: {w}" for w in cal.warnings] if cal is not None else []
     if pose is P.UNKNOWN:
@@ -742,7 +756,8 @@ def _run(args: argparse.Namespace) -> int:
 
 EXAMPLES = """\
 examples:
-  sdca analyze cam1.jpg cam2.jpg --checkpoint run/best.pt --out analysis
+  sdca analyze cam1.jpg cam2.jpg --out analysis             # the shipped BEV-Net
+  sdca analyze cam1.jpg --height 6 --pitch 30 --checkpoint run/best.pt --out analysis
   sdca analyze --points people.csv --height 6 --pitch 30 --image-size 1536 2048 --out analysis
   sdca analyze --points boxes.csv --self-calibrate frame1.jpg frame2.jpg --out analysis
   sdca analyze --points people.csv --calibration calib.json --out analysis
@@ -771,7 +786,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         nargs="*",
         help="image files (PNG, JPEG, ...), optional with --points; or one video with --every",
     )
-    p.add_argument("--checkpoint", help="a BEV-Net checkpoint written by sdca train")
+    p.add_argument(
+        "--checkpoint",
+        help="a BEV-Net checkpoint written by sdca train (default: the shipped model, trained on synthetic "
+        "scenes; docs/model.md)",
+    )
     p.add_argument(
         "--points",
         metavar="PEOPLE.csv",
@@ -821,9 +840,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--size",
         type=int,
         nargs=2,
-        default=(384, 512),
         metavar=("H", "W"),
-        help="image size the model runs at (default 384 512; multiples of 8, at least 32)",
+        help="image size the model runs at (multiples of 8, at least 32; default the size the model was "
+        "trained at: 192 256 for the shipped model, else 384 512)",
     )
     p.add_argument(
         "--image-size",
