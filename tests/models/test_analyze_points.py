@@ -739,3 +739,55 @@ def test_the_cityuhk_annotation_csv_is_a_people_file(tmp_path):
     assert len(people) == 24  # the estimated ones are people too
     got = {int(p["source_line"]): (float(p["x_m"]), float(p["y_m"])) for p in people}
     np.testing.assert_allclose([got[k + 2] for k in range(24)], world, rtol=2e-3, atol=2e-3)
+
+
+class TestMinScore:
+    def test_boxes_below_the_score_are_dropped_and_the_rest_keep_their_lines(self, tmp_path):
+        h, pitch = 6.0, math.radians(30.0)
+        K = _intrinsics()
+        boxes = _tight_boxes(WORLD_A[:4], h, pitch, K)
+        boxes[:, 4] = [0.9, 0.2, 0.8, 0.5]
+        path = _write_csv(
+            tmp_path / "boxes.csv", ["image", "x1", "y1", "x2", "y2", "score"], [("a.png", *b) for b in boxes]
+        )
+        out = tmp_path / "o"
+        argv = [
+            "analyze",
+            "--points",
+            str(path),
+            "--height",
+            "6",
+            "--pitch",
+            "30",
+            "--image-size",
+            "480",
+            "640",
+        ]
+        assert main([*argv, "--min-score", "0.6", "--out", str(out), "--quiet"]) == 0
+        (rep,) = json.loads((out / "images.json").read_text())
+        got = np.array([[p["x_m"], p["y_m"]] for p in rep["people"]])
+        np.testing.assert_allclose(got, WORLD_A[[0, 2]], atol=1e-6)  # the 0.9 and 0.8 boxes, in order
+        rows = _read_csv(out / "people.csv")
+        assert [r["source_line"] for r in rows] == ["2", "4"]  # the CSV lines of the kept boxes
+        assert rep["num_violating_pairs"] == 0  # the close partners (0.2, 0.5) were dropped
+
+    def test_min_score_needs_scored_boxes(self, tmp_path, capsys):
+        path = _write_csv(tmp_path / "feet.csv", ["image", "u", "v"], [("a.png", 300.0, 400.0)])
+        argv = [
+            "analyze",
+            "--points",
+            str(path),
+            "--height",
+            "6",
+            "--pitch",
+            "30",
+            "--image-size",
+            "480",
+            "640",
+        ]
+        _usage_error(
+            capsys, [*argv, "--min-score", "0.5", "--out", str(tmp_path / "o")], "--min-score", "score"
+        )
+        assert not (tmp_path / "o").exists()
+        _usage_error(capsys, ["analyze", "x.png", "--min-score", "0.5"], "--min-score")
+        _usage_error(capsys, [*argv, "--min-score", "nan"], "--min-score")

@@ -196,6 +196,10 @@ def _check_args(args: argparse.Namespace) -> None:
                 )
         if args.checkpoint is not None and not Path(args.checkpoint).is_file():
             raise UsageError(f"--checkpoint: {args.checkpoint}: no such checkpoint file")
+    if args.min_score is not None:
+        if not points:
+            raise UsageError("--min-score: only with --points boxes or --detector (a score per box)")
+        check_number("--min-score", args.min_score, "a box score", low=-1e9, high=1e9)
     if args.head_height is not None and not args.self_calibrate:
         raise UsageError("--head-height: only with --self-calibrate (the prior of the self-calibration)")
     if args.calibration is not None and not Path(args.calibration).is_file():
@@ -428,6 +432,29 @@ def _finish(args, reports, uncertainty, to_draw, header, lines=None, extra=None,
     return 0
 
 
+def _keep_scores(people, min_score: float):
+    """The people whose box score is at least ``min_score`` (``--min-score``); the rows keep their CSV
+    lines, so every report still names the line a person came from."""
+    import dataclasses
+
+    if people.score is None:
+        raise UsageError(
+            f"--min-score: {people.path} has no score column; it needs boxes with scores "
+            "(image,x1,y1,x2,y2,score)"
+        )
+    keep = people.score >= min_score
+    cut = lambda a: None if a is None else a[keep]
+    return dataclasses.replace(
+        people,
+        feet=people.feet[keep],
+        head=cut(people.head),
+        score=people.score[keep],
+        image=people.image[keep],
+        lines=people.lines[keep],
+        calibrate=cut(people.calibrate),
+    )
+
+
 def _inputs_from_csv(args: argparse.Namespace):
     """People, image names, image size and the images to draw on, from ``--points`` (and the images)."""
     from sdca_models.app import points_analysis as PA
@@ -612,6 +639,8 @@ def _run_points(args: argparse.Namespace) -> int:
         people, names, size, images, times, extra = _inputs_from_csv(args)
         title = "# sdca analyze --points"
     source = people.path
+    if args.min_score is not None:
+        people = _keep_scores(people, args.min_score)
     cal = _load_calibration(args) if args.calibration is not None else None
     PA.check_points_inside(people.feet, people.lines, size, source, "feet")
 
@@ -796,6 +825,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="PEOPLE.csv",
         help="your own detections: image,u,v (feet) or image,x1,y1,x2,y2[,score] (boxes) or "
         "image,head_u,head_v,feet_u,feet_v; no model is run",
+    )
+    p.add_argument(
+        "--min-score",
+        type=float,
+        metavar="S",
+        help="with --points boxes that have a score column, or --detector: keep the boxes scoring at least S",
     )
     p.add_argument(
         "--detector",
