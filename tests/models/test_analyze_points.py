@@ -538,7 +538,10 @@ class TestDetector:
         clip = tmp_path / "clip.mp4"
         clip.write_bytes(b"not a video")
         _usage_error(capsys, ["analyze", str(clip), "--detector", "hog"], "clip.mp4", "--every")
-        _usage_error(capsys, ["analyze", str(clip), "--every", "1"], "--every", "--detector")
+        _usage_error(
+            capsys, ["analyze", str(clip), "--every", "1", "--points", str(good)], "--every", "--points"
+        )
+        _usage_error(capsys, ["analyze", str(clip), "--every", "1"], "clip.mp4", "not a readable video")
         _usage_error(capsys, ["analyze", str(clip), "--every", "0", "--detector", "hog"], "--every")
         _usage_error(
             capsys, ["analyze", str(clip), str(png), "--every", "1", "--detector", "hog"], "one video"

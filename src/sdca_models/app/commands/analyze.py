@@ -153,12 +153,10 @@ def _check_args(args: argparse.Namespace) -> None:
         check_number("--every", args.every, "the seconds between analysed frames", low=0.0, low_open=True)
         if len(args.images) != 1:
             raise UsageError(f"--every: expected one video file, got {len(args.images)} inputs")
-        if args.detector is None:
-            raise UsageError("--every: a video is analysed with --detector hog")
+        if args.points is not None:
+            raise UsageError("--every: a video is analysed by a model or --detector hog, not --points")
     elif videos:
-        raise UsageError(
-            f"{videos[0]}: a video; give --every SECONDS (and --detector hog) to analyse its frames"
-        )
+        raise UsageError(f"{videos[0]}: a video; give --every SECONDS to analyse its frames")
     if points:
         flag = "--points" if args.points is not None else "--detector"
         if args.checkpoint is not None:
@@ -321,8 +319,6 @@ def _run_model(args: argparse.Namespace) -> int:
         model, ckpt = load_shipped()
         model_name = "the shipped BEV-Net (trained on synthetic scenes)"
         notes = [SYNTHETIC_NOTE]
-        if not args.quiet:
-            print(f"sdca analyze: note: {SYNTHETIC_NOTE}", file=sys.stderr)
     model.eval()
     magnification = checkpoint_magnification(ckpt)
     H, W = args.size if args.size is not None else (model_image_size(ckpt) or DEFAULT_MODEL_SIZE)
@@ -336,34 +332,54 @@ def _run_model(args: argparse.Namespace) -> int:
         pose = P.KNOWN_POSE
     else:
         pose = P.UNKNOWN
-    reports, cameras, to_draw = [], [], []
-    for i, path in enumerate(tqdm(args.images, desc="analyse", disable=args.quiet, leave=False)):
-        img, native = _load_image(path, (H, W), with_native_size=True)
-        x = ((torch.from_numpy(img).permute(2, 0, 1).float() / 255 - mean) / std)[None]
+
+    def camera_for(native, what):
         if cal is not None:
             if cal.image_size is None and native != (H, W):
                 raise UsageError(
-                    f"--calibration: it records no image size, so it holds only for {H}x{W} images; {path} "
+                    f"--calibration: it records no image size, so it holds only for {H}x{W} images; {what} "
                     f"is {native[0]}x{native[1]}"
                 )
-            _calibration_camera(cal, native, path)  # refuses an image of another shape
+            _calibration_camera(cal, native, what)  # refuses an image of another shape
             # The model sees the image resized to --size: the calibration's intrinsics follow it.
-            cam = cal.camera((H, W) if cal.image_size is not None else None, dtype=torch.float32)
-        else:
-            cam = g.GroundCamera.create(
-                args.height if args.height is not None else 8.0,
-                math.radians(args.pitch) if args.pitch is not None else 0.6,
-                fu,
-                fv,
-                uc,
-                vc,
-            )
+            return cal.camera((H, W) if cal.image_size is not None else None, dtype=torch.float32)
+        return g.GroundCamera.create(
+            args.height if args.height is not None else 8.0,
+            math.radians(args.pitch) if args.pitch is not None else 0.6,
+            fu,
+            fv,
+            uc,
+            vc,
+        )
+
+    frames, times = _model_inputs(args, (H, W))
+    video = args.every is not None
+    if video and not given:
+        # One fixed camera: the median of the pose the model predicts on each frame is every frame's pose.
+        frames = list(frames)
+        with torch.no_grad():
+            poses = torch.stack(
+                [torch.cat(model.pose(_normalise(img, mean, std))) for _, img, _ in frames]
+            )  # (F, 2): height, pitch
+        height, pitch = poses.median(0).values.tolist()
+        fixed = g.GroundCamera.create(height, pitch, fu, fv, uc, vc)
+        given = True
+        notes.append(
+            f"camera pose: the median of the model's predictions over the {len(frames)} frames, "
+            f"{height:.2f} m and {math.degrees(pitch):.1f} deg"
+        )
+    else:
+        fixed = None
+    reports, cameras, to_draw = [], [], []
+    for i, (name, img, native) in enumerate(tqdm(frames, desc="analyse", disable=args.quiet, leave=False)):
+        x = _normalise(img, mean, std)
+        cam = fixed if fixed is not None else camera_for(native, name)
         with torch.no_grad():
             pred = model(x, cam, teacher_forcing=given)
         if not given:
             cam = cam.with_pose(pred["height"], pred["pitch"])
         bev = density(pred["bev_map"], magnification)
-        name = Path(path).name
+        stem = Path(name).stem if not video else name.replace("@", "_")
         (rep,) = A.analyze_bev_maps(
             bev, cam, names=[name], safe_distance=args.safe_distance, risk_threshold=args.risk_threshold
         )
@@ -374,14 +390,17 @@ def _run_model(args: argparse.Namespace) -> int:
             to_draw.append(
                 (
                     lambda p, item=item: A.save_analysis_picture(*item, p),
-                    f"pictures/{i:03d}_{Path(path).stem}.png",
+                    f"pictures/{i:03d}_{stem}.png",
                 )
             )
     uncertainty = P.uncertainties(reports, cameras, pose)
     if cal is not None:
         how = f"camera pose from {Path(args.calibration).name} ({cal.method})"
+    elif args.height is not None:
+        how = "camera pose given"
     else:
-        how = "camera pose " + ("given" if args.height is not None else "predicted by the model")
+        how = "camera pose predicted by the model" + (" (the median over the frames)" if video else "")
+    extra = [lambda o: _write_timeseries(o, reports, [times[r.image] for r in reports])] if video else None
     header = [
         "# sdca analyze",
         "",
@@ -395,7 +414,68 @@ def _run_model(args: argparse.Namespace) -> int:
             "pairs.csv: the predicted pose's uncertainty is not known, so distance_sd_m and "
             "p_closer are left empty.",
         ]
-    return _finish(args, reports, uncertainty, to_draw, header, warnings=warnings)
+    rc = _finish(args, reports, uncertainty, to_draw, header, extra=extra, warnings=warnings)
+    if args.checkpoint is None and not args.quiet:  # once, beside the results (they are in report.md too)
+        print(f"sdca analyze: note: {notes[0]}", file=sys.stderr)
+    return rc
+
+
+def _normalise(img, mean, std):
+    """``(H, W, 3)`` uint8 RGB -> the network's ``(1, 3, H, W)`` normalised input."""
+    import torch
+
+    return ((torch.from_numpy(img).permute(2, 0, 1).float() / 255 - mean) / std)[None]
+
+
+def _model_inputs(args: argparse.Namespace, size: tuple[int, int]):
+    """What the model analyses: ``(name, image resized to size, native size)`` for each image, or each
+    frame of the video (``--every``), and the frames' times (``{name: seconds}``, empty for images)."""
+    from pathlib import Path
+
+    from skimage import transform
+
+    times: dict[str, float] = {}
+    if args.every is None:
+        bare = [Path(p).name for p in args.images]
+
+        def images():
+            for p in args.images:
+                img, native = _load_image(p, size, with_native_size=True)
+                yield (Path(p).name if bare.count(Path(p).name) == 1 else str(p)), img, native
+
+        return images(), times
+    import numpy as np
+
+    from sdca_models.app.video import read_frames
+
+    video = args.images[0]
+    try:
+        frames = read_frames(video, args.every)
+    except ImportError as exc:
+        raise UsageError(f"--every: {exc}") from None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    stem = Path(video).stem
+
+    def decoded():
+        n = 0
+        try:
+            for t, frame in frames:
+                name = f"{stem}@{t:09.3f}s"
+                times[name] = float(t)
+                native = (int(frame.shape[0]), int(frame.shape[1]))
+                img = frame
+                if native != tuple(size):
+                    img = transform.resize(frame / 255.0, size, order=1, anti_aliasing=True)
+                    img = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+                n += 1
+                yield name, img, native
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        if n == 0:
+            raise UsageError(f"{video}: no frames (is --every longer than the video?)")
+
+    return decoded(), times
 
 
 def _finish(args, reports, uncertainty, to_draw, header, lines=None, extra=None, warnings=()) -> int:
@@ -792,6 +872,7 @@ examples:
   sdca analyze --points people.csv --calibration calib.json --out analysis
   sdca analyze frame1.jpg frame2.jpg --detector hog --out analysis
   sdca analyze clip.mp4 --every 2 --detector hog --calibration calib.json --out analysis
+  sdca analyze clip.mp4 --every 2 --out analysis              # the shipped BEV-Net, one pose for all frames
 
 people.csv is image,u,v (feet pixels), image,x1,y1,x2,y2[,score] (person boxes) or
 image,head_u,head_v,feet_u,feet_v; see docs/application.md.
@@ -849,7 +930,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--every",
         type=float,
         metavar="SECONDS",
-        help="the input is a video: analyse a frame every SECONDS (the [video] extra), with one calibration "
+        help="the input is a video: analyse a frame every SECONDS (the [video] extra), with one camera pose "
         "for all frames, and write timeseries.csv/.png",
     )
     p.add_argument(
