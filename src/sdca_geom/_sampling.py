@@ -12,9 +12,14 @@ a few MiB at a time. Design: ``docs/warp.md``; measurements: ``benchmarks/README
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
+import sys
 import threading
+import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
@@ -370,6 +375,97 @@ class _SecondOrderError(torch.autograd.Function):
         )
 
 
+#: Outputs of at least this many bytes are advised onto transparent huge pages (:func:`_empty_rows`).
+_HUGE_MIN_BYTES = 1 << 25
+_MADV_HUGEPAGE = 14  # <sys/mman.h> on Linux
+_PAGE = 4096
+
+
+@functools.cache
+def _madvise() -> Callable[[int, int], int] | None:
+    """libc's ``madvise`` when transparent huge pages are on request (``[madvise]`` or ``[always]``)."""
+    if sys.platform != "linux":
+        return None
+    try:
+        mode = Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text()
+        if "[never]" in mode:
+            return None
+        fn = ctypes.CDLL(None, use_errno=True).madvise
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+    fn.restype = ctypes.c_int
+    return lambda start, length: fn(start, length, _MADV_HUGEPAGE)
+
+
+def _empty_rows(n: int, c: int, like: Tensor) -> Tensor:
+    """A new ``(n, c)`` tensor for a gather's output, its pages advised onto transparent huge pages.
+
+    With glibc's default ``malloc`` a tensor of more than 32 MiB is a fresh mapping whose 4 KiB pages
+    fault in one by one on first touch: for the 432 MiB of the BEV-Net workload's output, 110 000 faults,
+    most of the warp's time. Advised (``MADV_HUGEPAGE``) before it is touched, the mapping faults in 2 MiB
+    pages, 512 times fewer. Advice is only advice: where the kernel or the platform declines, nothing
+    changes; memory that is already resident (a reused heap block) is unaffected. Not under
+    :func:`torch.compile` (no host calls in a graph).
+    """
+    out = torch.empty(n, c, dtype=like.dtype, device=like.device)
+    nbytes = n * c * out.element_size()
+    if like.device.type == "cpu" and nbytes >= _HUGE_MIN_BYTES and not torch.compiler.is_compiling():
+        advise = _madvise()
+        if advise is not None:
+            start = -(-out.data_ptr() // _PAGE) * _PAGE
+            end = (out.data_ptr() + nbytes) // _PAGE * _PAGE
+            if end > start:
+                advise(start, end - start)
+    return out
+
+
+#: Whether this build of torch has MKL (its sparse-dense product; read once, not under torch.compile).
+_MKL = torch.backends.mkl.is_available()
+
+
+def _direct_ok(table: Tensor) -> bool:
+    """Whether :func:`_bag_sum` can write its output in place: the CPU, MKL's sparse product, float32/64,
+    eager mode."""
+    return (
+        not torch.compiler.is_compiling()
+        and _MKL
+        and table.device.type == "cpu"
+        and table.dtype in (torch.float32, torch.float64)
+    )
+
+
+def _bag_sum(idx: Tensor, table: Tensor, wts: Tensor, out: Tensor) -> Tensor:
+    """``out[n] = Σ_k wts[n, k] · table[idx[n, k]]`` written into ``out (N, C)`` in place (no autograd).
+
+    ``embedding_bag`` allocates its output, so a caller's tensor (``out=``) or a huge-page one
+    (:func:`_empty_rows`) could only be filled by a second pass over it. The same sum is the product of a
+    sparse ``(N, rows)`` matrix with ``k`` entries per row — the taps' weights at their table rows, in CSR
+    form, built without copies from ``idx`` and ``wts`` — with the table, which ``addmm`` writes into
+    ``out`` (MKL's sparse-dense product, each output row summed by one thread in tap order: the
+    bits of ``embedding_bag``'s sum). Callers check :func:`_direct_ok` and that ``out`` is contiguous.
+    """
+    n, k = idx.shape
+    if n == 0:
+        return out
+    crow = torch.arange(0, n * k + 1, k, dtype=idx.dtype, device=idx.device)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": a stable op for this use
+        warnings.simplefilter("ignore", UserWarning)
+        A = torch.sparse_csr_tensor(
+            crow, idx.reshape(-1), wts.reshape(-1), size=(n, table.shape[0]), check_invariants=False
+        )
+        return torch.addmm(out, A, table, beta=0, out=out)
+
+
+def _forward_sum(idx: Tensor, table: Tensor, wts: Tensor) -> Tensor:
+    """The gather's value (no autograd): :func:`_bag_sum` into a new :func:`_empty_rows` where
+    :func:`_direct_ok` (whatever the size, so that a result and the same gather into ``out=`` are equal
+    bit for bit: ``embedding_bag`` and MKL may round differently in the last bit), else ``embedding_bag``."""
+    if _direct_ok(table) and wts.dtype == table.dtype:
+        return _bag_sum(idx, table, wts, _empty_rows(idx.shape[0], table.shape[1], table))
+    return F.embedding_bag(idx, table, mode="sum", per_sample_weights=wts)
+
+
 def _gather(idx: Tensor, table: Tensor, wts: Tensor, scatter: Callable[[], Scatter] | None = None) -> Tensor:
     """``embedding_bag(idx, table, per_sample_weights=wts)``; the gradients by :class:`_GatherGrad`.
 
@@ -377,10 +473,10 @@ def _gather(idx: Tensor, table: Tensor, wts: Tensor, scatter: Callable[[], Scatt
     table's gradient will be needed).
     """
     if not (torch.is_grad_enabled() and (table.requires_grad or wts.requires_grad)):
-        return F.embedding_bag(idx, table, mode="sum", per_sample_weights=wts)
+        return _forward_sum(idx, table, wts)
     if wts.requires_grad and table.requires_grad:
         wts = _WeightGradGuard.apply(wts, table)
-    out = F.embedding_bag(idx, table.detach(), mode="sum", per_sample_weights=wts.detach())
+    out = _forward_sum(idx, table.detach(), wts.detach())
     kept = None if scatter is None or not table.requires_grad else scatter()
     return _GatherGrad.apply(out, table, idx, wts, kept)
 
@@ -450,6 +546,14 @@ def _gather_into(features: Tensor, taps: Taps, shared: bool, out: Tensor) -> Ten
     M, Hd, Wd = out.shape[1], out.shape[3], out.shape[4]
     P = M * Hd * Wd  # taps per image
     dst = out.permute(0, 1, 3, 4, 2)  # (B, M, H_d, W_d, C), a view of out
+    if dst.is_contiguous() and _direct_ok(features) and taps.wts.dtype == features.dtype:
+        # out's own layout (channels-last strides, as bev_warp returns): the sum goes straight into it.
+        if not shared:
+            _bag_sum(taps.idx, _pixel_rows(features), taps.wts, dst.view(-1, C))
+            return out
+        for b in range(B):
+            _bag_sum(taps.idx, _pixel_rows(features[b : b + 1]), taps.wts, dst[b].view(-1, C))
+        return out
     row_bytes = Wd * C * out.element_size()
     plane_rows = max(1, _OUT_PIECE_BYTES // row_bytes)
     for b in range(B):
@@ -468,7 +572,7 @@ def _gather_into(features: Tensor, taps: Taps, shared: bool, out: Tensor) -> Ten
                 lo, hi, dst_piece = m0 * Hd * Wd, m1 * Hd * Wd, dst[b, m0:m1]
             else:
                 lo, hi, dst_piece = (m0 * Hd + r0) * Wd, (m0 * Hd + r1) * Wd, dst[b, m0, r0:r1]
-            piece = F.embedding_bag(idx[lo:hi], table, mode="sum", per_sample_weights=wts[lo:hi])
+            piece = _forward_sum(idx[lo:hi], table, wts[lo:hi])
             dst_piece.copy_(piece.view(dst_piece.shape))
     return out
 

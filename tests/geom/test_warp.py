@@ -1041,7 +1041,10 @@ class TestOverhead:
         f = torch.randn(1, 8, 12, 16, requires_grad=True)
         cam = {k: v.float().requires_grad_() for k, v in _cam(1, scale=1 / 32).items()}
         ops = _top_level_ops(lambda: g.bev_warp(f, **cam, plane_heights=(0.0, 1.5)), nested=True)
-        assert "aten::_embedding_bag_forward_only" in ops and "aten::_embedding_bag" not in ops
+        assert "aten::_embedding_bag" not in ops  # the recording path is never taken
+        # the forward-only gather: MKL's in-place sparse product where torch has MKL, else embedding_bag's
+        direct = "aten::addmm" if torch.backends.mkl.is_available() else "aten::_embedding_bag_forward_only"
+        assert direct in ops
 
     def test_geometry_is_a_few_dozen_ops(self):
         # The camera check, clamps and the 9 planes' grid from the homography entries directly: 98 ops on
@@ -1074,3 +1077,61 @@ class TestOverhead:
         ops = _top_level_ops(lambda: S_._transpose_rows(large, 2, 3072, 256))
         assert ops.count("aten::copy_") == 2 * 2, ops  # two copies per chunk of ~4 MiB (one image)
         assert torch.equal(S_._transpose_rows(small, 1, 3072, 64), small.transpose(1, 2))
+
+
+class TestDirectGather:
+    """The gather written in place (``_bag_sum``: MKL's sparse-dense product) and its huge-page output."""
+
+    @pytest.mark.parametrize("dtype", [torch.float32, f64])
+    @pytest.mark.parametrize("itype", [torch.int32, torch.int64])
+    def test_the_sparse_product_is_the_weighted_tap_sum(self, dtype, itype):
+        if not S_._MKL:
+            pytest.skip("this torch has no MKL")
+        gen = torch.Generator().manual_seed(3)
+        table = torch.randn(50, 7, dtype=dtype, generator=gen)
+        idx = torch.randint(0, 50, (33, 4), generator=gen).to(itype)
+        wts = torch.rand(33, 4, dtype=dtype, generator=gen)
+        wts[::3, 1] = 0  # taps outside the image: weight 0 at a clamped row
+        want = (table.double()[idx.long()] * wts.double()[..., None]).sum(1)  # independent: gather, sum
+        out = torch.full((33, 7), float("nan"), dtype=dtype)
+        assert S_._bag_sum(idx, table, wts, out) is out
+        # to a few units of the last place of the sum of |terms| (cancellation makes relative errors large)
+        scale = (table.double()[idx.long()].abs() * wts.double()[..., None]).sum(1)
+        eps = torch.finfo(dtype).eps
+        assert bool(((out.double() - want).abs() <= 4 * eps * scale).all())
+        assert S_._bag_sum(idx[:0], table, wts[:0], out[:0]).shape == (0, 7)
+
+    def test_without_mkl_the_warp_falls_back_to_embedding_bag(self, monkeypatch):
+        f = torch.randn(2, 6, 12, 16)
+        cam = _cam(2, dtype=torch.float32, scale=1 / 32)
+        direct = g.bev_warp(f, **cam, plane_heights=(0.0, 1.5))
+        monkeypatch.setattr(S_, "_MKL", False)
+        ops = _top_level_ops(lambda: g.bev_warp(f, **cam, plane_heights=(0.0, 1.5)), nested=True)
+        assert "aten::_embedding_bag_forward_only" in ops and "aten::addmm" not in ops
+        fallback = g.bev_warp(f, **cam, plane_heights=(0.0, 1.5))
+        torch.testing.assert_close(fallback, direct, rtol=1e-6, atol=1e-6)
+
+    def test_a_large_output_is_advised_onto_huge_pages_inside_its_own_pages(self, monkeypatch):
+        calls = []
+        monkeypatch.setattr(S_, "_madvise", lambda: lambda start, length: calls.append((start, length)) or 0)
+        like = torch.empty(0)
+        n = S_._HUGE_MIN_BYTES // (4 * 64) + 3
+        out = S_._empty_rows(n, 64, like)
+        assert out.shape == (n, 64) and out.dtype == torch.float32
+        ((start, length),) = calls
+        lo, hi = out.data_ptr(), out.data_ptr() + out.numel() * 4
+        assert start % S_._PAGE == 0 and length % S_._PAGE == 0
+        assert lo <= start < start + length <= hi and length >= hi - lo - 2 * S_._PAGE
+        calls.clear()
+        S_._empty_rows(100, 64, like)  # small: from the heap, left alone
+        assert calls == []
+        monkeypatch.setattr(S_, "_madvise", lambda: None)  # no THP (or not Linux): a plain tensor
+        assert S_._empty_rows(n, 64, like).shape == (n, 64)
+
+    def test_huge_page_advice_is_accepted_by_this_kernel_or_declined_quietly(self):
+        advise = S_._madvise.__wrapped__()  # uncached: what this machine offers
+        if advise is None:
+            pytest.skip("no transparent huge pages here")
+        t = torch.empty(S_._HUGE_MIN_BYTES // 4)
+        start = -(-t.data_ptr() // S_._PAGE) * S_._PAGE
+        assert advise(start, 16 * S_._PAGE) in (0, -1)  # 0 where allowed; never raises
