@@ -9,10 +9,10 @@ reference on the same inputs, the targets of issue 16 and the README section of 
 
 One run measures both memory policies: the parent starts one child process per policy
 (``SDCA_MALLOC=retain`` — the ``sdca`` commands' — and ``system``, glibc's default as a library user has
-it), each child times every method and returns JSON; ``--isa avx2`` runs the children with ATen, oneDNN
-and FBGEMM held to AVX2 (``ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2
-FBGEMM_ENABLE_INSTRUCTIONS=AVX2``), and ``--profile`` records where a forward spends its time with
-``perf`` and says which ISA the ATen kernels ran in.
+it), each child times every method and returns JSON; ``--isa avx2`` runs the children with ATen, oneDNN,
+FBGEMM and MKL held to AVX2 (``ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2
+FBGEMM_ENABLE_INSTRUCTIONS=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2``), and ``--profile`` records where a forward
+spends its time with ``perf`` and says which ISA the ATen and MKL kernels ran in.
 """
 
 from __future__ import annotations
@@ -42,10 +42,16 @@ OURS_CL = "sdca bev_warp, channels-last input"
 GS_CL = "grid_sample, grids concatenated, channels-last input"
 KORNIA = "kornia warp_perspective per plane"
 NAIVE = "naive per-plane gather loop"
+OURS_EB = "sdca bev_warp, embedding_bag gather (no in-place product)"
 #: ``--quick`` times these only (the other baselines take seconds).
-QUICK_METHODS = (OURS, OURS_OUT, OURS_PLAN, GS_CAT, GS_EXP, FLOOR)
+QUICK_METHODS = (OURS, OURS_EB, OURS_OUT, OURS_PLAN, GS_CAT, GS_EXP, FLOOR)
 #: The environment that holds ATen, oneDNN and FBGEMM (its own dispatch) to AVX2.
-AVX2_ENV = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "FBGEMM_ENABLE_INSTRUCTIONS": "AVX2"}
+AVX2_ENV = {
+    "ATEN_CPU_CAPABILITY": "avx2",
+    "ONEDNN_MAX_CPU_ISA": "AVX2",
+    "FBGEMM_ENABLE_INSTRUCTIONS": "AVX2",
+    "MKL_ENABLE_INSTRUCTIONS": "AVX2",  # MKL's sparse product (the gather) has its own dispatch too
+}
 POLICIES = ("retain", "system")
 MARK_BEGIN, MARK_END = "<!-- bench_warp:begin -->", "<!-- bench_warp:end -->"
 
@@ -81,6 +87,21 @@ def _naive(p: dict, x: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
     return torch.stack(outs, 1)
 
 
+def _without_mkl(fn: Callable) -> Callable:
+    """``fn`` run with the gather of earlier sessions: ``embedding_bag`` into its own (4 KiB-page) output
+    instead of MKL's sparse product written in place into a huge-page one (``sdca_geom._sampling``)."""
+    from sdca_geom import _sampling
+
+    def run(*args):
+        saved, _sampling._MKL = _sampling._MKL, False
+        try:
+            return fn(*args)
+        finally:
+            _sampling._MKL = saved
+
+    return run
+
+
 def methods(p: dict) -> dict[str, dict[str, Callable[[], object]]]:
     """``name -> {"fwd": fn[, "fb": fn]}``: the package's methods and the baselines added here.
 
@@ -92,6 +113,7 @@ def methods(p: dict) -> dict[str, dict[str, Callable[[], object]]]:
     xcl = x0.contiguous(memory_format=torch.channels_last)  # a channels-last backbone's features
     base = core.methods(p)
     out = {k: base[k] for k in (OURS, OURS_OUT, OURS_PLAN, GS_CAT)}
+    out[OURS_EB] = core.closures(_without_mkl(lambda *a: core.ours(p, *a)), x0, h, th)
     out[OURS_CL] = core.closures(lambda *a: core.ours(p, *a), xcl, h, th)
     out[GS_CL] = core.closures(lambda *a: core.gs_cat(p, *a), xcl, p["grid"])
     out[GS_EXP] = base[GS_EXP]
@@ -257,8 +279,14 @@ def profile_forward(seconds: float = 20.0) -> dict:
                 isa[k] += 100 * pct / total
                 break
     jit = sum(100 * pct / total for pct, dso, _ in rows if dso.startswith("[JIT]"))
+    # MKL (linked into libtorch_cpu) names its kernels by ISA: mkl_spblas_avx512_..., mkl_spblas_avx2_...
+    mkl = {"avx512": 0.0, "avx2": 0.0, "other": 0.0}
+    for pct, _, sym in rows:
+        if sym.startswith("mkl_"):
+            key = "avx512" if "avx512" in sym else "avx2" if "avx2" in sym else "other"
+            mkl[key] += 100 * pct / total
     top = [f"{100 * pct / total:.1f}% {dso}: {sym[:140]}" for pct, dso, sym in rows[:12]]
-    return {"aten_isa_percent": isa, "jit_percent": jit, "top": top}
+    return {"aten_isa_percent": isa, "mkl_isa_percent": mkl, "jit_percent": jit, "top": top}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -418,8 +446,10 @@ def section(mi: dict, results: dict, command: str, prof: dict | None, quick: boo
             lines.append(f"not taken: {prof['error']}.")
         else:
             isa = ", ".join(f"{k} {v:.1f} %" for k, v in prof["aten_isa_percent"].items())
+            mkl = ", ".join(f"{k} {v:.1f} %" for k, v in prof.get("mkl_isa_percent", {}).items())
             lines += [
-                f"samples in ATen kernels by ISA: {isa}; in run-time generated code (FBGEMM's "
+                f"samples in ATen kernels by ISA: {isa}; in MKL kernels (the gather's sparse product, ISA "
+                f"capped by `MKL_ENABLE_INSTRUCTIONS`): {mkl}; in run-time generated code (FBGEMM's "
                 f"`embedding_bag` kernels, ISA capped by `FBGEMM_ENABLE_INSTRUCTIONS`): "
                 f"{prof['jit_percent']:.1f} %. Hottest:",
                 "",
