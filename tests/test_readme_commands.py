@@ -106,7 +106,9 @@ def test_readme_commands_run_in_order(tmp_path):
     made_inputs = False
     for command in readme_commands():
         argv = shlex.split(command)
-        if not made_inputs and any(a.endswith((".jpg", ".csv")) for a in argv):
+        # A reader's own files (not one an earlier command wrote, like the demo's CSVs) are made once.
+        brought = [a for a in argv if a.endswith((".jpg", ".csv")) and not (tmp_path / a).exists()]
+        if not made_inputs and brought:
             _user_files(tmp_path)
             made_inputs = True
         argv = argv + TINY[_subcommand(argv)]

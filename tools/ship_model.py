@@ -1,9 +1,10 @@
 """Package a trained run as the shipped BEV-Net (docs/model.md): weights, SHA-256, manifest, test scores.
 
-    python tools/ship_model.py RUN_DIR --data DATA_DIR [--checkpoint best.pt] [--max-images N]
+    python tools/ship_model.py RUN_DIR --data DATA_DIR [--checkpoint best.pt | --average K] [--max-images N]
 
-1. reads ``RUN_DIR/best.pt`` (or ``--checkpoint``) and writes a weights-only checkpoint (no optimiser, no
-   RNG state) to ``src/sdca_models/app/weights/bevnet-shipped.pt``, through a temporary file;
+1. reads ``RUN_DIR/best.pt`` (or ``--checkpoint``, or with ``--average K`` the mean of the weights of the
+   run's last ``K`` epoch snapshots) and writes a weights-only checkpoint (no optimiser, no RNG state) to
+   ``src/sdca_models/app/weights/bevnet-shipped.pt``, through a temporary file;
 2. writes its SHA-256 into ``src/sdca_models/app/shipped.py`` (``SHA256 = "..."``);
 3. scores the model (predicted pose, the paper's setting, and the true pose) and the baselines it must beat
    (the paper's ``cc-oracle``, ``cc-oracle-plain``, ``det-pseudo``, ``feet-oracle``) on the data set's test
@@ -58,11 +59,41 @@ def _scores(result) -> dict:
     return {k: (float(v) if isinstance(v, (int, float)) else v) for k, v in t.items()}
 
 
+def _paired(model_rows: list[dict], base_rows: list[dict], draws: int = 10000) -> dict:
+    """Model minus baseline, per image, for Chamfer D (m) and risk IoU (%): the mean difference and its
+    95 % paired-bootstrap interval (images resampled with replacement, numpy seed 0)."""
+    import numpy as np
+
+    ids = [r["id"] for r in model_rows]
+    if ids != [r["id"] for r in base_rows]:
+        raise ValueError("the two evaluations scored different images")
+    rng = np.random.default_rng(0)
+    pick = rng.integers(0, len(ids), size=(draws, len(ids)))
+    out = {}
+    for key, label, factor in (("chamfer", "chamfer_m", 1.0), ("risk_iou", "risk_iou_pct", 100.0)):
+        d = factor * (np.array([r[key] for r in model_rows]) - np.array([r[key] for r in base_rows]))
+        boot = d[pick].mean(1)
+        out[label] = {
+            "mean_difference": float(d.mean()),
+            "ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+            "model_better_images": int((d < 0).sum() if key == "chamfer" else (d > 0).sum()),
+            "images": len(d),
+        }
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", type=Path, help="the run folder of sdca train configs/bevnet-shipped.toml")
     ap.add_argument("--data", type=Path, required=True, help="the data set it was trained on")
     ap.add_argument("--checkpoint", type=Path, help="default RUN/best.pt")
+    ap.add_argument(
+        "--average",
+        type=int,
+        default=0,
+        metavar="K",
+        help="ship the mean of the weights of the run's last K epoch snapshots (RUN/epoch_*.pt) instead",
+    )
     ap.add_argument("--max-images", type=int, default=0, help="score only the first N test images")
     ap.add_argument("--command", default="sdca train configs/bevnet-shipped.toml", help="for the manifest")
     args = ap.parse_args(argv)
@@ -71,11 +102,20 @@ def main(argv: list[str] | None = None) -> int:
     from sdca_models.app.cli import checkpoint_magnification
     from sdca_models.data import CityUHKBEV
     from sdca_models.evaluation.evaluate import baseline_predictor, evaluate, model_predictor
-    from sdca_models.training.checkpoint import FORMAT, atomic_save, load_checkpoint
+    from sdca_models.training.checkpoint import FORMAT, atomic_save, average_weights, load_checkpoint
     from sdca_models.training.loading import load_model
 
-    src = args.checkpoint or args.run / "best.pt"
-    ckpt = load_checkpoint(src, map_location="cpu")
+    if args.average:
+        snaps = sorted(args.run.glob("epoch_*.pt"))[-args.average :]
+        if len(snaps) < args.average:
+            print(f"{args.run}: {len(snaps)} epoch snapshots, not --average {args.average}", file=sys.stderr)
+            return 2
+        ckpt = average_weights(snaps)
+        chosen = {"averaged_epoch_snapshots": [p.name for p in snaps]}
+    else:
+        src = args.checkpoint or args.run / "best.pt"
+        ckpt = load_checkpoint(src, map_location="cpu")
+        chosen = {"checkpoint": src.name}
     weights = {
         "format": FORMAT,
         "kind": "weights",
@@ -102,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     protocol = cfg.get("data", {}).get("protocol", "mixed")
     test = CityUHKBEV(args.data, split="test", protocol=protocol, normalize=True)
     t0 = time.perf_counter()
-    scores = {}
+    scores, rows = {}, {}
     for name, pred in [
         ("bevnet-shipped", model_predictor(model, teacher_forcing=False, magnification=m)),
         ("bevnet-shipped-true-pose", model_predictor(model, teacher_forcing=True, magnification=m)),
@@ -110,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     ]:
         res = evaluate(pred, test, name=name, batch_size=8, max_images=args.max_images, progress=True)
         scores[name] = {**_scores(res), **res.extra}
+        rows[name] = res.rows
         print(name, json.dumps(scores[name]))
     manifest = {
         "file": shipped.WEIGHTS.name,
@@ -126,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
             ),
             "data_seed": cfg.get("synth", {}).get("seed"),
             "config": cfg,
-            "chosen": weights["progress"],
+            "chosen": {**chosen, "progress_of_last": weights["progress"]},
             **_run_facts(args.run),
             "machine": f"{_cpu_model()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
             f"CPU capability {torch.backends.cpu.get_cpu_capability()}",
@@ -135,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
             "split": f"test ({protocol} protocol) of {args.data.name}",
             "images": len(test) if not args.max_images else min(args.max_images, len(test)),
             "scores": scores,
+            "paired": {b: _paired(rows["bevnet-shipped"], rows[b]) for b in ("cc-oracle", "det-pseudo")},
             "scoring_minutes": round((time.perf_counter() - t0) / 60, 1),
         },
     }

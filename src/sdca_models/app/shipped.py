@@ -39,7 +39,7 @@ WEIGHTS = _HERE / "bevnet-shipped.pt"
 #: How it was trained and what it scored (package data, JSON).
 MANIFEST = _HERE / "bevnet-shipped.json"
 #: SHA-256 of :data:`WEIGHTS`; a file with any other digest is refused.
-SHA256 = "f0f174ef968b034c056df016cf6a941ea35aaefb756ff0e849cb2ce6cc1210cf"
+SHA256 = "c76cea86eb6be2f6ef497b311bb3c08269cb937a8790b7b509c7c1a7a8b817c8"
 
 #: What a user of a real camera must know about the shipped model (printed once by ``sdca analyze``).
 SYNTHETIC_NOTE = (
