@@ -289,11 +289,6 @@ def _scatter_plan(idx: Tensor, rows: int) -> Scatter:
     return Scatter(order, bags, _bag_offsets(keys, rows))
 
 
-#: A table gradient whose output gradient is at most this many bytes is summed by ``index_add`` instead of
-#: the sorted gather (:class:`_GatherGrad`).
-_INDEX_ADD_MAX_BYTES = 1 << 24
-
-
 class _GatherGrad(torch.autograd.Function):
     """Identity on the gathered rows; its backward gives the gradients of the table and the tap weights.
 
@@ -327,19 +322,10 @@ class _GatherGrad(torch.autograd.Function):
         grad = grad.contiguous()
         grad_table = grad_wts = None
         if ctx.needs_input_grad[1]:
-            n, k = idx.shape
-            if grad.device.type == "cpu" and n * grad.shape[1] * grad.element_size() <= _INDEX_ADD_MAX_BYTES:
-                # Small, on the CPU: one scatter-add of the weighted rows (index_add is serial over the taps
-                # there, in tap order, the order of the sorted bags; on CUDA it is atomic, hence not) costs
-                # less than sorting the taps. By size only, so that a plan and bev_warp agree bit for bit.
-                rows = (grad[:, None, :] * wts[:, :, None]).reshape(n * k, grad.shape[1])
-                zero = torch.zeros(ctx.rows, grad.shape[1], dtype=grad.dtype, device=grad.device)
-                grad_table = zero.index_add(0, idx.reshape(-1), rows)
-            else:
-                order, bags, offsets = scatter if ctx.has_scatter else _scatter_plan(idx, ctx.rows)
-                grad_table = F.embedding_bag(
-                    bags, grad, offsets, mode="sum", per_sample_weights=wts.reshape(-1)[order]
-                )
+            order, bags, offsets = scatter if ctx.has_scatter else _scatter_plan(idx, ctx.rows)
+            grad_table = F.embedding_bag(
+                bags, grad, offsets, mode="sum", per_sample_weights=wts.reshape(-1)[order]
+            )
         if ctx.needs_input_grad[3]:
             n, k = idx.shape
             flat = idx.reshape(-1)
