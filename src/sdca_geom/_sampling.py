@@ -375,7 +375,7 @@ class _SecondOrderError(torch.autograd.Function):
         )
 
 
-#: Outputs of at least this many bytes are advised onto transparent huge pages (:func:`_empty_rows`).
+#: Outputs of at least this many bytes are written in place onto transparent huge pages (:func:`_fresh_rows`).
 _HUGE_MIN_BYTES = 1 << 25
 _MADV_HUGEPAGE = 14  # <sys/mman.h> on Linux
 _PAGE = 4096
@@ -398,26 +398,64 @@ def _madvise() -> Callable[[int, int], int] | None:
     return lambda start, length: fn(start, length, _MADV_HUGEPAGE)
 
 
-def _empty_rows(n: int, c: int, like: Tensor) -> Tensor:
-    """A new ``(n, c)`` tensor for a gather's output, its pages advised onto transparent huge pages.
+@functools.cache
+def _mincore() -> Callable[[int], bool | None] | None:
+    """``resident(page_address)``: whether that page is in memory (libc's ``mincore``), or None off Linux."""
+    if sys.platform != "linux":
+        return None
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).mincore
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p)
+    fn.restype = ctypes.c_int
+    vec = ctypes.c_ubyte(0)
 
-    With glibc's default ``malloc`` a tensor of more than 32 MiB is a fresh mapping whose 4 KiB pages
-    fault in one by one on first touch: for the 432 MiB of the BEV-Net workload's output, 110 000 faults,
-    most of the warp's time. Advised (``MADV_HUGEPAGE``) before it is touched, the mapping faults in 2 MiB
-    pages, 512 times fewer. Advice is only advice: where the kernel or the platform declines, nothing
-    changes; memory that is already resident (a reused heap block) is unaffected. Not under
-    :func:`torch.compile` (no host calls in a graph).
+    def resident(page: int) -> bool | None:
+        if fn(page, _PAGE, ctypes.byref(vec)) != 0:
+            return None
+        return bool(vec.value & 1)
+
+    return resident
+
+
+def _fresh_rows(n: int, c: int, like: Tensor) -> Tensor | None:
+    """A new ``(n, c)`` CPU tensor of at least :data:`_HUGE_MIN_BYTES` whose pages are not in memory yet
+    (a fresh mapping, as glibc's default ``malloc`` gives every block that large), advised onto
+    transparent huge pages before first touch; None where the block is already resident (a reused heap
+    block, as under the ``sdca`` commands' retained heap) or residency cannot be told: there
+    ``embedding_bag`` into its own output is the faster gather (no faults to save; MKL's product is ~15 %
+    slower at the BEV-Net workload).
+
+    Why: a fresh mapping's 4 KiB pages fault in one by one on first touch — for the 432 MiB output of the
+    BEV-Net workload 110 000 faults, most of the warp's time under glibc's default ``malloc``. Advised
+    (``MADV_HUGEPAGE``) before it is touched, it faults in 2 MiB pages, 512 times fewer. Advice is only
+    advice: where the kernel declines, nothing changes. Not under :func:`torch.compile` (no host calls).
     """
+    if like.device.type != "cpu" or n * c * like.element_size() < _HUGE_MIN_BYTES:
+        return None
+    if torch.compiler.is_compiling():
+        return None
+    resident = _mincore()
+    if resident is None:
+        return None
     out = torch.empty(n, c, dtype=like.dtype, device=like.device)
-    nbytes = n * c * out.element_size()
-    if like.device.type == "cpu" and nbytes >= _HUGE_MIN_BYTES and not torch.compiler.is_compiling():
-        advise = _madvise()
-        if advise is not None:
-            start = -(-out.data_ptr() // _PAGE) * _PAGE
-            end = (out.data_ptr() + nbytes) // _PAGE * _PAGE
-            if end > start:
-                advise(start, end - start)
+    first = -(-out.data_ptr() // _PAGE) * _PAGE
+    if resident(first) is not False:
+        return None
+    _advise(out)
     return out
+
+
+def _advise(out: Tensor) -> None:
+    """Advise the whole pages inside ``out``'s memory onto transparent huge pages (where offered)."""
+    advise = _madvise()
+    if advise is not None:
+        nbytes = out.numel() * out.element_size()
+        start = -(-out.data_ptr() // _PAGE) * _PAGE
+        end = (out.data_ptr() + nbytes) // _PAGE * _PAGE
+        if end > start:
+            advise(start, end - start)
 
 
 #: Whether this build of torch has MKL (its sparse-dense product; read once, not under torch.compile).
@@ -439,7 +477,7 @@ def _bag_sum(idx: Tensor, table: Tensor, wts: Tensor, out: Tensor) -> Tensor:
     """``out[n] = Σ_k wts[n, k] · table[idx[n, k]]`` written into ``out (N, C)`` in place (no autograd).
 
     ``embedding_bag`` allocates its output, so a caller's tensor (``out=``) or a huge-page one
-    (:func:`_empty_rows`) could only be filled by a second pass over it. The same sum is the product of a
+    (:func:`_fresh_rows`) could only be filled by a second pass over it. The same sum is the product of a
     sparse ``(N, rows)`` matrix with ``k`` entries per row — the taps' weights at their table rows, in CSR
     form, built without copies from ``idx`` and ``wts`` — with the table, which ``addmm`` writes into
     ``out`` (MKL's sparse-dense product, each output row summed by one thread in tap order: the
@@ -458,11 +496,13 @@ def _bag_sum(idx: Tensor, table: Tensor, wts: Tensor, out: Tensor) -> Tensor:
 
 
 def _forward_sum(idx: Tensor, table: Tensor, wts: Tensor) -> Tensor:
-    """The gather's value (no autograd): :func:`_bag_sum` into a new :func:`_empty_rows` where
-    :func:`_direct_ok` (whatever the size, so that a result and the same gather into ``out=`` are equal
-    bit for bit: ``embedding_bag`` and MKL may round differently in the last bit), else ``embedding_bag``."""
+    """The gather's value (no autograd). A large output that would be a fresh mapping (:func:`_fresh_rows`)
+    is written in place by :func:`_bag_sum` onto huge pages; everything else is ``embedding_bag``'s (its
+    output from the heap: nothing to save). The two kernels may round the last bit differently."""
     if _direct_ok(table) and wts.dtype == table.dtype:
-        return _bag_sum(idx, table, wts, _empty_rows(idx.shape[0], table.shape[1], table))
+        out = _fresh_rows(idx.shape[0], table.shape[1], table)
+        if out is not None:
+            return _bag_sum(idx, table, wts, out)
     return F.embedding_bag(idx, table, mode="sum", per_sample_weights=wts)
 
 
@@ -546,7 +586,8 @@ def _gather_into(features: Tensor, taps: Taps, shared: bool, out: Tensor) -> Ten
     M, Hd, Wd = out.shape[1], out.shape[3], out.shape[4]
     P = M * Hd * Wd  # taps per image
     dst = out.permute(0, 1, 3, 4, 2)  # (B, M, H_d, W_d, C), a view of out
-    if dst.is_contiguous() and _direct_ok(features) and taps.wts.dtype == features.dtype:
+    big = out.numel() * out.element_size() >= _HUGE_MIN_BYTES
+    if big and dst.is_contiguous() and _direct_ok(features) and taps.wts.dtype == features.dtype:
         # out's own layout (channels-last strides, as bev_warp returns): the sum goes straight into it.
         if not shared:
             _bag_sum(taps.idx, _pixel_rows(features), taps.wts, dst.view(-1, C))
@@ -572,7 +613,7 @@ def _gather_into(features: Tensor, taps: Taps, shared: bool, out: Tensor) -> Ten
                 lo, hi, dst_piece = m0 * Hd * Wd, m1 * Hd * Wd, dst[b, m0:m1]
             else:
                 lo, hi, dst_piece = (m0 * Hd + r0) * Wd, (m0 * Hd + r1) * Wd, dst[b, m0, r0:r1]
-            piece = _forward_sum(idx[lo:hi], table, wts[lo:hi])
+            piece = F.embedding_bag(idx[lo:hi], table, mode="sum", per_sample_weights=wts[lo:hi])
             dst_piece.copy_(piece.view(dst_piece.shape))
     return out
 

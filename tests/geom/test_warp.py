@@ -1041,10 +1041,7 @@ class TestOverhead:
         f = torch.randn(1, 8, 12, 16, requires_grad=True)
         cam = {k: v.float().requires_grad_() for k, v in _cam(1, scale=1 / 32).items()}
         ops = _top_level_ops(lambda: g.bev_warp(f, **cam, plane_heights=(0.0, 1.5)), nested=True)
-        assert "aten::_embedding_bag" not in ops  # the recording path is never taken
-        # the forward-only gather: MKL's in-place sparse product where torch has MKL, else embedding_bag's
-        direct = "aten::addmm" if torch.backends.mkl.is_available() else "aten::_embedding_bag_forward_only"
-        assert direct in ops
+        assert "aten::_embedding_bag_forward_only" in ops and "aten::_embedding_bag" not in ops
 
     def test_geometry_is_a_few_dozen_ops(self):
         # The camera check, clamps and the 9 planes' grid from the homography entries directly: 98 ops on
@@ -1101,32 +1098,80 @@ class TestDirectGather:
         assert bool(((out.double() - want).abs() <= 4 * eps * scale).all())
         assert S_._bag_sum(idx[:0], table, wts[:0], out[:0]).shape == (0, 7)
 
-    def test_without_mkl_the_warp_falls_back_to_embedding_bag(self, monkeypatch):
-        f = torch.randn(2, 6, 12, 16)
-        cam = _cam(2, dtype=torch.float32, scale=1 / 32)
-        direct = g.bev_warp(f, **cam, plane_heights=(0.0, 1.5))
-        monkeypatch.setattr(S_, "_MKL", False)
-        ops = _top_level_ops(lambda: g.bev_warp(f, **cam, plane_heights=(0.0, 1.5)), nested=True)
-        assert "aten::_embedding_bag_forward_only" in ops and "aten::addmm" not in ops
-        fallback = g.bev_warp(f, **cam, plane_heights=(0.0, 1.5))
-        torch.testing.assert_close(fallback, direct, rtol=1e-6, atol=1e-6)
+    @staticmethod
+    def _big():
+        # an output of 9 planes x 256 channels x 64x64 float32 = 36 MiB: above _HUGE_MIN_BYTES
+        f = torch.randn(1, 256, 64, 64, generator=torch.Generator().manual_seed(5))
+        cam = _cam(1, dtype=torch.float32, scale=1 / 8)
+        return f, {**cam, "plane_heights": (0.0, *g.HEAD_PLANE_HEIGHTS)}
 
-    def test_a_large_output_is_advised_onto_huge_pages_inside_its_own_pages(self, monkeypatch):
+    def test_a_large_fresh_output_is_written_in_place_and_equals_embedding_bags(self, monkeypatch):
+        if not S_._MKL or S_._mincore() is None:
+            pytest.skip("needs MKL and mincore")
+        f, cam = self._big()
+        monkeypatch.setattr(S_, "_mincore", lambda: lambda page: False)  # a fresh mapping, whatever malloc
+        with torch.no_grad():
+            ops = _top_level_ops(lambda: g.bev_warp(f, **cam), nested=True)
+            direct = g.bev_warp(f, **cam)
+        assert "aten::addmm" in ops and "aten::_embedding_bag_forward_only" not in ops
+        monkeypatch.setattr(S_, "_mincore", lambda: lambda page: True)  # a resident heap block
+        with torch.no_grad():
+            ops = _top_level_ops(lambda: g.bev_warp(f, **cam), nested=True)
+            bag = g.bev_warp(f, **cam)
+        assert "aten::_embedding_bag_forward_only" in ops and "aten::addmm" not in ops
+        torch.testing.assert_close(direct, bag, rtol=1e-6, atol=1e-6)
+        # out= of the warp's own layout takes the in-place product too
+        out = torch.empty_like(direct)
+        with torch.no_grad():
+            assert g.bev_warp(f, **cam, out=out) is out
+        torch.testing.assert_close(out, bag, rtol=1e-6, atol=1e-6)
+        monkeypatch.setattr(S_, "_MKL", False)  # without MKL: embedding_bag everywhere
+        monkeypatch.setattr(S_, "_mincore", lambda: lambda page: False)
+        with torch.no_grad():
+            ops = _top_level_ops(lambda: g.bev_warp(f, **cam), nested=True)
+        assert "aten::addmm" not in ops
+
+    def test_the_gradients_of_the_in_place_path_are_those_of_embedding_bag(self, monkeypatch):
+        if not S_._MKL:
+            pytest.skip("needs MKL")
+        f, cam = self._big()
+        grads = []
+        for fresh in (False, True):
+            monkeypatch.setattr(S_, "_mincore", lambda fresh=fresh: lambda page: not fresh)
+            x = f.clone().requires_grad_()
+            h = cam["height"].clone().requires_grad_()
+            out = g.bev_warp(x, h, cam["pitch"], cam["fu"], cam["fv"], plane_heights=cam["plane_heights"])
+            out.square().sum().backward()
+            grads.append((out.detach(), x.grad, h.grad))
+        for a, b in zip(*grads, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+    def test_fresh_rows_advise_huge_pages_inside_their_own_pages(self, monkeypatch):
         calls = []
         monkeypatch.setattr(S_, "_madvise", lambda: lambda start, length: calls.append((start, length)) or 0)
+        monkeypatch.setattr(S_, "_mincore", lambda: lambda page: False)
         like = torch.empty(0)
         n = S_._HUGE_MIN_BYTES // (4 * 64) + 3
-        out = S_._empty_rows(n, 64, like)
+        out = S_._fresh_rows(n, 64, like)
         assert out.shape == (n, 64) and out.dtype == torch.float32
         ((start, length),) = calls
         lo, hi = out.data_ptr(), out.data_ptr() + out.numel() * 4
         assert start % S_._PAGE == 0 and length % S_._PAGE == 0
         assert lo <= start < start + length <= hi and length >= hi - lo - 2 * S_._PAGE
-        calls.clear()
-        S_._empty_rows(100, 64, like)  # small: from the heap, left alone
-        assert calls == []
-        monkeypatch.setattr(S_, "_madvise", lambda: None)  # no THP (or not Linux): a plain tensor
-        assert S_._empty_rows(n, 64, like).shape == (n, 64)
+        assert S_._fresh_rows(100, 64, like) is None  # small: from the heap
+        monkeypatch.setattr(S_, "_mincore", lambda: lambda page: True)
+        assert S_._fresh_rows(n, 64, like) is None  # resident: nothing to save
+        monkeypatch.setattr(S_, "_mincore", lambda: None)
+        assert S_._fresh_rows(n, 64, like) is None  # cannot tell: the ordinary path
+
+    def test_mincore_tells_a_touched_page_from_an_untouched_one(self):
+        resident = S_._mincore.__wrapped__()
+        if resident is None:
+            pytest.skip("no mincore here")
+        t = torch.empty(S_._HUGE_MIN_BYTES // 4)  # a fresh mapping under glibc's default malloc
+        first = -(-t.data_ptr() // S_._PAGE) * S_._PAGE
+        t[(first - t.data_ptr()) // 4 :][:1].fill_(1.0)  # touch the first whole page
+        assert resident(first) is True
 
     def test_huge_page_advice_is_accepted_by_this_kernel_or_declined_quietly(self):
         advise = S_._madvise.__wrapped__()  # uncached: what this machine offers
