@@ -440,22 +440,20 @@ def _fresh_rows(n: int, c: int, like: Tensor) -> Tensor | None:
     if resident is None:
         return None
     out = torch.empty(n, c, dtype=like.dtype, device=like.device)
-    first = -(-out.data_ptr() // _PAGE) * _PAGE
-    if resident(first) is not False:
+    start, end = _whole_pages(out)
+    if end <= start or resident(start) is not False:
         return None
-    _advise(out)
+    advise = _madvise()
+    if advise is not None:
+        advise(start, end - start)
     return out
 
 
-def _advise(out: Tensor) -> None:
-    """Advise the whole pages inside ``out``'s memory onto transparent huge pages (where offered)."""
-    advise = _madvise()
-    if advise is not None:
-        nbytes = out.numel() * out.element_size()
-        start = -(-out.data_ptr() // _PAGE) * _PAGE
-        end = (out.data_ptr() + nbytes) // _PAGE * _PAGE
-        if end > start:
-            advise(start, end - start)
+def _whole_pages(t: Tensor) -> tuple[int, int]:
+    """``(start, end)`` addresses of the whole pages inside a contiguous tensor's memory."""
+    start = -(-t.data_ptr() // _PAGE) * _PAGE
+    end = (t.data_ptr() + t.numel() * t.element_size()) // _PAGE * _PAGE
+    return start, end
 
 
 #: Whether this build of torch has MKL (its sparse-dense product; read once, not under torch.compile).

@@ -744,6 +744,10 @@ def test_the_cityuhk_annotation_csv_is_a_people_file(tmp_path):
     np.testing.assert_allclose([got[k + 2] for k in range(24)], world, rtol=2e-3, atol=2e-3)
 
 
+#: A known camera for the min-score tests: 6 m, 30 degrees, images of 480x640.
+KNOWN_POSE_480x640 = ["--height", "6", "--pitch", "30", "--image-size", "480", "640"]
+
+
 class TestMinScore:
     def test_boxes_below_the_score_are_dropped_and_the_rest_keep_their_lines(self, tmp_path):
         h, pitch = 6.0, math.radians(30.0)
@@ -754,18 +758,7 @@ class TestMinScore:
             tmp_path / "boxes.csv", ["image", "x1", "y1", "x2", "y2", "score"], [("a.png", *b) for b in boxes]
         )
         out = tmp_path / "o"
-        argv = [
-            "analyze",
-            "--points",
-            str(path),
-            "--height",
-            "6",
-            "--pitch",
-            "30",
-            "--image-size",
-            "480",
-            "640",
-        ]
+        argv = ["analyze", "--points", str(path), *KNOWN_POSE_480x640]
         assert main([*argv, "--min-score", "0.6", "--out", str(out), "--quiet"]) == 0
         (rep,) = json.loads((out / "images.json").read_text())
         got = np.array([[p["x_m"], p["y_m"]] for p in rep["people"]])
@@ -776,18 +769,7 @@ class TestMinScore:
 
     def test_min_score_needs_scored_boxes(self, tmp_path, capsys):
         path = _write_csv(tmp_path / "feet.csv", ["image", "u", "v"], [("a.png", 300.0, 400.0)])
-        argv = [
-            "analyze",
-            "--points",
-            str(path),
-            "--height",
-            "6",
-            "--pitch",
-            "30",
-            "--image-size",
-            "480",
-            "640",
-        ]
+        argv = ["analyze", "--points", str(path), *KNOWN_POSE_480x640]
         _usage_error(
             capsys, [*argv, "--min-score", "0.5", "--out", str(tmp_path / "o")], "--min-score", "score"
         )

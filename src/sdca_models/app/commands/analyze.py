@@ -420,6 +420,32 @@ def _run_model(args: argparse.Namespace) -> int:
     return rc
 
 
+def _video_frames(args: argparse.Namespace):
+    """The frames of ``--every``'s video as ``(name, frame, time_s)``: the file is opened and checked now
+    (one-line :class:`UsageError`), the frames are decoded lazily."""
+    from pathlib import Path
+
+    from sdca_models.app.video import read_frames
+
+    video = args.images[0]
+    try:
+        frames = read_frames(video, args.every)
+    except ImportError as exc:
+        raise UsageError(f"--every: {exc}") from None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    stem = Path(video).stem
+
+    def items():
+        try:
+            for t, frame in frames:
+                yield f"{stem}@{t:09.3f}s", frame, float(t)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+
+    return items()
+
+
 def _normalise(img, mean, std):
     """``(H, W, 3)`` uint8 RGB -> the network's ``(1, 3, H, W)`` normalised input."""
     import torch
@@ -446,34 +472,21 @@ def _model_inputs(args: argparse.Namespace, size: tuple[int, int]):
         return images(), times
     import numpy as np
 
-    from sdca_models.app.video import read_frames
-
-    video = args.images[0]
-    try:
-        frames = read_frames(video, args.every)
-    except ImportError as exc:
-        raise UsageError(f"--every: {exc}") from None
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    stem = Path(video).stem
+    frames = _video_frames(args)
 
     def decoded():
         n = 0
-        try:
-            for t, frame in frames:
-                name = f"{stem}@{t:09.3f}s"
-                times[name] = float(t)
-                native = (int(frame.shape[0]), int(frame.shape[1]))
-                img = frame
-                if native != tuple(size):
-                    img = transform.resize(frame / 255.0, size, order=1, anti_aliasing=True)
-                    img = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
-                n += 1
-                yield name, img, native
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
+        for name, frame, t in frames:
+            times[name] = t
+            native = (int(frame.shape[0]), int(frame.shape[1]))
+            img = frame
+            if native != tuple(size):
+                img = transform.resize(frame / 255.0, size, order=1, anti_aliasing=True)
+                img = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+            n += 1
+            yield name, img, native
         if n == 0:
-            raise UsageError(f"{video}: no frames (is --every longer than the video?)")
+            raise UsageError(f"{args.images[0]}: no frames (is --every longer than the video?)")
 
     return decoded(), times
 
@@ -621,25 +634,9 @@ def _inputs_from_detector(args: argparse.Namespace):
     from sdca_models.app.people_file import People
 
     if args.every is not None:
-        from sdca_models.app.video import read_frames
-
-        video = args.images[0]
-        try:
-            frames = read_frames(video, args.every)
-        except ImportError as exc:
-            raise UsageError(f"--every: {exc}") from None
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
-        stem = Path(video).stem
-
-        def items():
-            try:
-                for t, frame in frames:
-                    yield f"{stem}@{t:09.3f}s", frame, t
-            except ValueError as exc:
-                raise UsageError(str(exc)) from None
-
-        source = Path(video)
+        frames = _video_frames(args)  # opened and checked now, decoded lazily
+        items = lambda: frames
+        source = Path(args.images[0])
     else:
         bare = [Path(p).name for p in args.images]
 
