@@ -46,15 +46,20 @@ import torch
 __all__ = [
     "PAPER_TABLE1",
     "PROTOCOLS",
+    "RECIPES",
     "StudyResult",
+    "authors_bev_stage",
     "bevnet_rows",
     "draw_study_figure",
     "machine_description",
+    "recipe_config",
     "row_type",
     "run_config",
     "run_study",
+    "split_pretraining",
     "study_json",
     "study_markdown",
+    "study_plan",
     "study_recipe",
     "write_outputs",
 ]
@@ -145,9 +150,104 @@ def bevnet_rows(ablations: Sequence[str] | None = None) -> list[str]:
     return ["bevnet", *(f"bevnet-{a}" for a in chosen)]
 
 
+#: The recipe rows (``recipes=True``, mixed protocol only): issue 15's 2 × 2 of the two departures from
+#: the authors' code most likely to matter, at equal epochs; ``bevnet`` itself is the fourth cell (this
+#: project's AdamW weight decay 0.01 and unfreeze schedule). ``wd``: the authors' weight decay 1e-5;
+#: ``schedule``: the authors' BEV-stage schedule (:func:`authors_bev_stage`).
+RECIPES: dict[str, dict[str, bool]] = {
+    "recipe-wd1e-5": {"wd": True, "schedule": False},
+    "recipe-authors-schedule": {"wd": False, "schedule": True},
+    "recipe-authors": {"wd": True, "schedule": True},
+}
+
+
+def _uses_bev(stage: Mapping[str, Any]) -> bool:
+    groups = [stage.get("train", ["bev"]), *stage.get("unfreeze", [])]
+    return any("bev" in g for g in groups)
+
+
+def split_pretraining(base: Mapping[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The recipe's leading stages that never train the BEV branch (the pretraining of the head, feet
+    and pose branches, paper §5.1), and the recipe of the rest.
+
+    Every BEV-Net row of a protocol starts from one shared pretraining run of these stages (the rows
+    differ only in the BEV branch, which they do not touch); the rest's learning rate is scaled by
+    ``gamma^epochs`` of the pretraining unless its first stage restarts the schedule, so a row's
+    learning rate continues where the pretraining left it, as in one run. AdamW's moments start afresh.
+    ``([], base)`` when the first stage trains the BEV branch.
+    """
+    from sdca_models.training.config import OptimConfig
+
+    stages = [dict(st) for st in base.get("stages", [])]
+    k = 0
+    while k < len(stages) and not _uses_bev(stages[k]):
+        k += 1
+    if k == 0 or k == len(stages):
+        return [], copy.deepcopy(dict(base))
+    rest = copy.deepcopy(dict(base))
+    rest["stages"] = stages[k:]
+    if not stages[k].get("restart_lr", False):
+        optim = rest.setdefault("optim", {})
+        epochs = sum(int(st.get("epochs", 1)) for st in stages[:k])
+        lr = float(optim.get("lr", OptimConfig.lr))
+        optim["lr"] = lr * float(optim.get("gamma", OptimConfig.gamma)) ** epochs
+        rest["_base_lr"] = lr
+    return stages[:k], rest
+
+
+def authors_bev_stage(epochs: int) -> dict[str, Any]:
+    """The authors' BEV stage on ``epochs`` epochs (``configs/bevnet-small-authors.toml``): the BEV branch
+    alone with the GT pose for the first 2.5 % (5 of their 200 epochs; at least one epoch), then the
+    predicted pose; head + feet join at 1/4, the pose decoder at 1/2, the pose encoder at 3/4 of the
+    stage; the learning rate restarts at the stage's first epoch."""
+    return {
+        "name": "bev",
+        "epochs": int(epochs),
+        "train": ["bev"],
+        "teacher_forcing_until": 0.025,
+        "unfreeze": [["head", "feet"], ["pose_decoder"], ["pose_encoder"]],
+        "unfreeze_at": [0.25, 0.5, 0.75],
+        "restart_lr": True,
+    }
+
+
+def recipe_config(row_base: Mapping[str, Any], name: str) -> dict[str, Any]:
+    """The recipe of :data:`RECIPES` row ``name`` from the rows' recipe ``row_base`` (the stages after the
+    pretraining, :func:`split_pretraining`): the authors' weight decay and/or the authors' BEV-stage
+    schedule on the same number of epochs (equal budget)."""
+    spec = RECIPES[name]
+    d = copy.deepcopy(dict(row_base))
+    optim = d.setdefault("optim", {})
+    if spec["wd"]:
+        optim["weight_decay"] = 1e-5
+    if spec["schedule"]:
+        epochs = sum(int(st.get("epochs", 1)) for st in d.get("stages", []))
+        d["stages"] = [authors_bev_stage(epochs)]
+        if "_base_lr" in d:  # the authors restart at the initial rate
+            optim["lr"] = d["_base_lr"]
+    return d
+
+
+def study_plan(
+    base: Mapping[str, Any],
+    ablations: Sequence[str] | None = None,
+    *,
+    scene_ablations: bool = True,
+    recipes: bool = False,
+) -> dict[str, list[str]]:
+    """The BEV-Net rows trained per protocol: ``bevnet`` and the ablations (:func:`bevnet_rows`; on the
+    scene-disjoint protocol only with ``scene_ablations``), then the :data:`RECIPES` rows on the mixed
+    protocol with ``recipes``."""
+    names = bevnet_rows(ablations)
+    plan = {p: list(names) if (p == "mixed" or scene_ablations) else ["bevnet"] for p in PROTOCOLS}
+    if recipes:
+        plan["mixed"] += list(RECIPES)
+    return plan
+
+
 def row_type(name: str) -> str:
     """Table 1's "Type" of a row: DET, CC, SDCA (BEV-Net), or "bound" for the oracles that are no method."""
-    if name.startswith("bevnet"):
+    if name.startswith(("bevnet", "recipe-")):
         return "SDCA"
     if name.startswith("det-"):
         return "DET"
@@ -182,11 +282,12 @@ def run_config(
     from sdca_models.training.config import config_from_dict
 
     d = copy.deepcopy(dict(base))
+    d.pop("_base_lr", None)
     d["out_dir"] = str(Path(out) / "runs" / protocol / name)
     d.setdefault("data", {}).update(root=str(data), protocol=protocol)
     model = d.setdefault("model", {})
     arch = dict(model.get("arch", {}))
-    if name != "bevnet":
+    if name.startswith("bevnet-"):
         arch.update(ABLATIONS[name.removeprefix("bevnet-")])
     model["arch"] = arch
     d.setdefault("runtime", {}).update(max_minutes=float(minutes), device=device)
@@ -294,6 +395,8 @@ def run_study(
     *,
     base: Mapping[str, Any] | None = None,
     ablations: Sequence[str] | None = None,
+    scene_ablations: bool = True,
+    recipes: bool = False,
     device: str = "auto",
     pictures: int = 4,
     synth: Mapping[str, Any] | None = None,
@@ -308,6 +411,9 @@ def run_study(
         budget_minutes: training wall time of all runs together, split equally over them.
         base: the training config of the BEV-Net rows (default :func:`study_recipe`).
         ablations: the ablation rows to train besides ``bevnet`` (default: all, :func:`bevnet_rows`).
+        scene_ablations: train the ablation rows on the scene-disjoint protocol too (False: the mixed
+            protocol only, as the paper's Table 1; ``bevnet`` is trained on both either way).
+        recipes: add the :data:`RECIPES` rows (mixed protocol): issue 15's recipe comparison.
         device: ``auto``, ``cpu`` or ``cuda[:N]`` for training and evaluation.
         pictures: test images in ``study_maps.png`` (0 = no figure).
         synth: a ``[synth]`` table: generate ``data`` with it when it holds no scene file.
@@ -329,20 +435,38 @@ def run_study(
 
     out = Path(out)
     base = study_recipe() if base is None else base
-    names = bevnet_rows(ablations)
-    share = budget_minutes / (len(names) * len(PROTOCOLS))
-    cfgs = {
-        (n, p): run_config(base, n, p, data, out, share, device=device, progress=progress, synth=synth)
-        for p in PROTOCOLS
-        for n in names
-    }
-    first = next(iter(cfgs.values()))
+    plans = study_plan(base, ablations, scene_ablations=scene_ablations, recipes=recipes)
+    pre_stages, row_base = split_pretraining(base)
+    n_runs = sum(len(v) for v in plans.values()) + (len(PROTOCOLS) if pre_stages else 0)
+    share = budget_minutes / n_runs
+    pre_cfgs = {}
+    if pre_stages:
+        for p in PROTOCOLS:
+            d = copy.deepcopy(dict(base))
+            d["stages"] = pre_stages
+            pre_cfgs[p] = run_config(
+                d, "pretrain", p, data, out, share, device=device, progress=progress, synth=synth
+            )
+    cfgs = {}
+    for p in PROTOCOLS:
+        for n in plans[p]:
+            d = row_base if n not in RECIPES else recipe_config(row_base, n)
+            if pre_stages:
+                d = copy.deepcopy(dict(d))
+                d.setdefault("model", {})["init_from"] = str(Path(pre_cfgs[p].out_dir) / "last.pt")
+            cfgs[(n, p)] = run_config(
+                d, n, p, data, out, share, device=device, progress=progress, synth=synth
+            )
+    first = next(iter(pre_cfgs.values())) if pre_cfgs else next(iter(cfgs.values()))
     ensure_data(first, progress=progress)
     result = StudyResult(rows=[])
 
-    for (n, p), cfg in tqdm(list(cfgs.items()), desc="study: train", disable=not progress):
+    jobs = [((("pretrain", p), c)) for p, c in pre_cfgs.items()] + list(cfgs.items())
+    for (n, p), cfg in tqdm(jobs, desc="study: train", disable=not progress):
         state = _train_run(cfg, progress)
         result.runs[f"{p}/{n}"] = {k: state.get(k) for k in ("epoch", "step", "wall_time_s", "finished")}
+        if n == "pretrain" and not state.get("finished"):
+            log(f"sdca study: {p}/pretrain stopped at its budget share before its epochs ended")
     result.train_minutes = sum(float(r["wall_time_s"]) for r in result.runs.values()) / 60.0
 
     t1 = time.perf_counter()
@@ -350,18 +474,18 @@ def run_study(
     eval_device = str(resolve_device(device))
     # The application room's baselines (det-hog: a real detector) join the evaluation room's.
     baselines = [*BASELINES, *APP_BASELINES]
-    jobs = [(p, n) for p in PROTOCOLS for n in [*baselines, *names]]
+    jobs = [(p, n) for p in PROTOCOLS for n in [*baselines, *plans[p]]]
     bar = tqdm(total=len(jobs), desc="study: evaluate", disable=not progress)
     for p in PROTOCOLS:
         ds = CityUHKBEV(data, split="test", protocol=p)
         if len(ds) == 0:
             raise ValueError(f"{data}: the {p!r} protocol's test part holds no image")
         models: dict[str, tuple[Any, dict[str, Any], str]] = {}
-        for n in [*baselines, *names]:
+        for n in [*baselines, *plans[p]]:
             bar.set_postfix_str(f"{p}/{n}")
             folder = out / "eval" / p / n
             model = ckpt = None
-            if n.startswith("bevnet"):
+            if n.startswith(("bevnet", "recipe-")):
                 model, ckpt, key = _row_model(models, cfgs[(n, p)], n, eval_device)
             elif n in MODEL_BASELINES:
                 model, ckpt, key = _row_model(models, cfgs[("bevnet", p)], "bevnet", eval_device)
@@ -375,7 +499,7 @@ def run_study(
 
                 mag = checkpoint_magnification(ckpt) if ckpt is not None else 100.0
                 try:
-                    if n.startswith("bevnet"):
+                    if n.startswith(("bevnet", "recipe-")):
                         predictor = model_predictor(model, magnification=mag)
                     elif n == "det-hog":
                         predictor = det_hog_predictor()

@@ -147,12 +147,17 @@ class ModelConfig:
         preset: ``"bevnet"`` (the paper's), ``"bevnet-small"`` or ``"bevnet-tiny"``.
         arch: :class:`sdca_models.network.bevnet.BEVNetConfig` fields replaced on the preset.
         vgg_weights, resnet_weights: optional local torchvision ImageNet weight files (``""`` = none).
+        init_from: an sdca checkpoint whose model weights start a fresh run (``""`` = none): every
+            parameter and buffer whose name and shape match is copied, the rest keep their seeded
+            initialisation (an ablation's BEV branch). Ignored on resume (the run's own checkpoint
+            holds the weights). ``sdca study`` starts every row from its protocol's shared pretraining.
     """
 
     preset: str = "bevnet-small"
     arch: dict = field(default_factory=dict)
     vgg_weights: str = ""
     resnet_weights: str = ""
+    init_from: str = ""
 
 
 @dataclass

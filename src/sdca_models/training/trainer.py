@@ -74,7 +74,7 @@ from sdca_models.training.runlog import RunLog
 from sdca_models.training.runtime import use_channels_last
 from sdca_models.training.stages import EpochPlan, plan_epoch, trainable_parts
 
-__all__ = ["Trainer", "build_model", "model_parts", "run_files", "seed_everything", "train"]
+__all__ = ["Trainer", "build_model", "init_from_checkpoint", "model_parts", "run_files", "seed_everything", "train"]
 
 
 #: Settings a resumed run may change without changing what it computes (budgets, display).
@@ -103,6 +103,8 @@ def build_model(cfg: TrainConfig) -> BEVNet:
         path = getattr(m, key)
         if path and not Path(path).is_file():
             raise ConfigError(f"model.{key}: no such weight file {path!r}")
+    if m.init_from and not Path(m.init_from).is_file():
+        raise ConfigError(f"model.init_from: no such checkpoint {m.init_from!r}")
     try:
         return build_bevnet(
             m.preset,
@@ -117,6 +119,33 @@ def build_model(cfg: TrainConfig) -> BEVNet:
             if getattr(m, k) and getattr(m, k) in str(exc)
         ]
         raise ConfigError(f"{' / '.join(named) or 'model weights'}: {exc}") from None
+
+
+def init_from_checkpoint(model: nn.Module, path: str | os.PathLike) -> dict[str, int]:
+    """Copy into ``model`` every parameter and buffer of checkpoint ``path``'s model whose name and shape
+    match (``model.init_from``); the others keep their initialisation.
+
+    Returns:
+        ``{"copied": n, "kept": m}``: entries of ``model`` copied and left as they were.
+
+    Raises:
+        ConfigError: the file is no readable sdca checkpoint, or not one entry fits (another network).
+    """
+    try:
+        ckpt = load_checkpoint(path)
+    except CheckpointError as exc:
+        raise ConfigError(f"model.init_from: {exc}") from None
+    src = ckpt["model"]
+    own = model.state_dict()
+    fit = {k: v for k, v in src.items() if k in own and tuple(own[k].shape) == tuple(v.shape)}
+    if not fit:
+        raise ConfigError(
+            f"model.init_from: {path}: not one weight fits this network (another preset or architecture?)"
+        )
+    with torch.no_grad():
+        for k, v in fit.items():
+            own[k].copy_(v)
+    return {"copied": len(fit), "kept": len(own) - len(fit)}
 
 
 def model_parts(model: BEVNet) -> dict[str, nn.Module]:
@@ -241,6 +270,8 @@ class Trainer:
         D.barrier(env)
         seed_everything(cfg.seed)
         model = build_model(cfg)
+        if ckpt is None and cfg.model.init_from:
+            self.init_report = init_from_checkpoint(model, cfg.model.init_from)
         self.channels_last = use_channels_last(cfg.runtime.channels_last, self.device)
         if self.channels_last:
             model = model.to(memory_format=torch.channels_last)

@@ -37,6 +37,10 @@ def _command(args: argparse.Namespace) -> str:
         parts += ["--pictures", str(args.pictures)]
     if args.ablations is not None:
         parts += ["--ablations", *args.ablations]
+    if args.no_scene_ablations:
+        parts += ["--no-scene-ablations"]
+    if args.recipes:
+        parts += ["--recipes"]
     for s in args.set or []:
         parts += ["--set", s]
     return shlex.join(parts)
@@ -106,6 +110,8 @@ def _run(args: argparse.Namespace) -> int:
             args.budget,
             base=base,
             ablations=args.ablations,
+            scene_ablations=not args.no_scene_ablations,
+            recipes=args.recipes,
             device=args.device,
             pictures=args.pictures,
             synth=synth,
@@ -152,6 +158,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="NAME",
         help="ablation rows to train besides bevnet (default: all of "
         "sdca_models.network.bevnet.ABLATIONS; none: give the flag alone)",
+    )
+    p.add_argument(
+        "--no-scene-ablations",
+        action="store_true",
+        help="train the ablation rows on the mixed protocol only (as the paper's Table 1); bevnet is "
+        "trained on both protocols either way",
+    )
+    p.add_argument(
+        "--recipes",
+        action="store_true",
+        help="add the recipe rows (mixed protocol, equal epochs): the authors' weight decay, the authors' "
+        "BEV-stage schedule, both (sdca_models.app.study.RECIPES)",
     )
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a training setting")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (training and evaluation)")
