@@ -59,27 +59,16 @@ def _scores(result) -> dict:
     return {k: (float(v) if isinstance(v, (int, float)) else v) for k, v in t.items()}
 
 
-def _paired(model_rows: list[dict], base_rows: list[dict], draws: int = 10000) -> dict:
+def _paired(model_rows: list[dict], base_rows: list[dict]) -> dict:
     """Model minus baseline, per image, for Chamfer D (m) and risk IoU (%): the mean difference and its
-    95 % paired-bootstrap interval (images resampled with replacement, numpy seed 0)."""
-    import numpy as np
+    95 % paired-bootstrap interval (:func:`sdca_models.evaluation.compare.paired_bootstrap`)."""
+    from sdca_models.evaluation.compare import paired_bootstrap
 
-    ids = [r["id"] for r in model_rows]
-    if ids != [r["id"] for r in base_rows]:
-        raise ValueError("the two evaluations scored different images")
-    rng = np.random.default_rng(0)
-    pick = rng.integers(0, len(ids), size=(draws, len(ids)))
-    out = {}
-    for key, label, factor in (("chamfer", "chamfer_m", 1.0), ("risk_iou", "risk_iou_pct", 100.0)):
-        d = factor * (np.array([r[key] for r in model_rows]) - np.array([r[key] for r in base_rows]))
-        boot = d[pick].mean(1)
-        out[label] = {
-            "mean_difference": float(d.mean()),
-            "ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
-            "model_better_images": int((d < 0).sum() if key == "chamfer" else (d > 0).sum()),
-            "images": len(d),
-        }
-    return out
+    res = paired_bootstrap(model_rows, base_rows)
+    for v in res.values():  # the manifest's key names
+        v["model_better_images"] = v.pop("a_better_images")
+        v.pop("significant")
+    return res
 
 
 def main(argv: list[str] | None = None) -> int:

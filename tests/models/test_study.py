@@ -7,12 +7,25 @@ import json
 import math
 import re
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 
 from sdca_models.app.cli import main as cli_main
 from sdca_models.app.detectors.baseline import APP_BASELINES
-from sdca_models.app.study import PROTOCOLS, StudyResult, bevnet_rows, study_json, study_markdown
+from sdca_models.app.study import (
+    PROTOCOLS,
+    RECIPES,
+    StudyResult,
+    authors_bev_stage,
+    bevnet_rows,
+    recipe_config,
+    run_config,
+    split_pretraining,
+    study_json,
+    study_markdown,
+    study_plan,
+)
 from sdca_models.evaluation.baselines import BASELINES
 from sdca_models.network.bevnet import ABLATIONS
 
@@ -53,7 +66,10 @@ class TestOutputs:
         ]
         result = StudyResult(rows=rows, train_minutes=1.25)
         data = study_json(result, "machine X", "sdca study ...")
-        assert set(data) == {"rows", "machine", "command", "minutes"} and data["minutes"] == 1.25
+        # The issue's schema, plus the paired comparisons.
+        assert (
+            set(data) == {"rows", "machine", "command", "minutes", "comparisons"} and data["minutes"] == 1.25
+        )
         md = study_markdown(result, "machine X", "sdca study ...", 2.0)
         for title in ("Mixed", "Scene-disjoint"):
             body = _table_rows(md, title)
@@ -66,6 +82,54 @@ class TestOutputs:
 # --------------------------------------------------------------------------------------------------
 # User errors: one line, exit 2 (no training)
 # --------------------------------------------------------------------------------------------------
+
+
+class TestRecipeAndPretraining:
+    """The shared pretraining (``split_pretraining``) and the recipe rows (``recipe_config``), checked
+    against the one-run schedule and the authors' config written out by hand."""
+
+    BASE: ClassVar[dict] = {
+        "optim": {"lr": 1e-3, "gamma": 0.9},
+        "stages": [
+            {"name": "pretrain", "epochs": 3, "train": ["head", "feet", "pose"], "loss": {"bev": 0.0}},
+            {"name": "bev", "epochs": 1, "train": ["bev"], "teacher_forcing": True},
+            {"name": "joint", "epochs": 5, "train": ["bev"], "unfreeze": [["pose"], ["feet"], ["head"]]},
+        ],
+    }
+
+    def test_rows_continue_the_pretraining_schedule(self):
+        pre, rest = split_pretraining(self.BASE)
+        assert [st["name"] for st in pre] == ["pretrain"]
+        assert [st["name"] for st in rest["stages"]] == ["bev", "joint"]
+        # One run would be at lr · gamma^3 when its BEV stage starts (epoch 3); a row starts there.
+        cfg = run_config(rest, "bevnet", "mixed", "d", "o", 1.0)
+        assert cfg.optim.lr == pytest.approx(1e-3 * 0.9**3, rel=1e-12)
+        assert cfg.optim.weight_decay == 0.01 and cfg.model.arch == {}
+
+    def test_no_pretraining_when_the_first_stage_trains_bev(self):
+        base = {"stages": self.BASE["stages"][1:]}
+        assert split_pretraining(base) == ([], base)
+        unfrozen = {"stages": [{"train": ["head"], "unfreeze": [["bev"]], "epochs": 2}]}
+        assert split_pretraining(unfrozen)[0] == []
+
+    def test_recipe_rows(self):
+        _, rest = split_pretraining(self.BASE)
+        wd = run_config(recipe_config(rest, "recipe-wd1e-5"), "recipe-wd1e-5", "mixed", "d", "o", 1.0)
+        assert wd.optim.weight_decay == 1e-5 and [s.name for s in wd.stages] == ["bev", "joint"]
+        assert wd.optim.lr == pytest.approx(1e-3 * 0.9**3, rel=1e-12)
+        for name, decay in (("recipe-authors-schedule", 0.01), ("recipe-authors", 1e-5)):
+            cfg = run_config(recipe_config(rest, name), name, "mixed", "d", "o", 1.0)
+            (st,) = cfg.stages  # configs/bevnet-small-authors.toml's BEV stage, on the same 6 epochs
+            assert (st.epochs, st.train, st.restart_lr, st.teacher_forcing_until) == (6, ["bev"], True, 0.025)
+            assert st.unfreeze == [["head", "feet"], ["pose_decoder"], ["pose_encoder"]]
+            assert st.unfreeze_at == [0.25, 0.5, 0.75]
+            assert cfg.optim.lr == 1e-3 and cfg.optim.weight_decay == decay  # restarted at the base rate
+        assert authors_bev_stage(6) == recipe_config(rest, "recipe-authors")["stages"][0]
+
+    def test_plan(self):
+        plan = study_plan(self.BASE, ["feet-only"], scene_ablations=False, recipes=True)
+        assert plan == {"mixed": ["bevnet", "bevnet-feet-only", *RECIPES], "scene": ["bevnet"]}
+        assert study_plan(self.BASE, ["feet-only"]) == {p: ["bevnet", "bevnet-feet-only"] for p in PROTOCOLS}
 
 
 class TestUserErrors:
@@ -119,13 +183,15 @@ def study_data(tmp_path_factory) -> Path:
 @pytest.mark.isolated
 class TestStudy:
     def test_completes_resumes_and_writes_the_schema(self, study_data, tmp_path, capsys):
+        from sdca_models.training.checkpoint import load_checkpoint
+
         out = tmp_path / "study"
         args = ["study", "--data", str(study_data), "--budget", "0.02", "--out", str(out), *TINY]
         args += ["--ablations", "feet-only"]
         assert cli_main(args) == 0
         capsys.readouterr()
         data = json.loads((out / "study.json").read_text())
-        assert set(data) == {"rows", "machine", "command", "minutes"}
+        assert set(data) == {"rows", "machine", "command", "minutes", "comparisons"}
         assert data["command"].startswith("sdca study --data ") and "--budget 0.02" in data["command"]
         assert isinstance(data["machine"], str) and data["minutes"] > 0
         names = [*BASELINES, *APP_BASELINES, "bevnet", "bevnet-feet-only"]  # det-hog: the real detector
@@ -145,7 +211,21 @@ class TestStudy:
             assert [r[1] for r in _table_rows(md, title)] == names
         assert (out / "study_maps.png").stat().st_size > 0
         runs = sorted(out.glob("runs/*/*/last.pt"))
-        assert len(runs) == 2 * len(PROTOCOLS)
+        assert len(runs) == 3 * len(PROTOCOLS)  # the shared pretraining, bevnet, bevnet-feet-only
+        for p in PROTOCOLS:  # every row starts from its own protocol's pretraining
+            for n in ("bevnet", "bevnet-feet-only"):
+                cfg = load_checkpoint(out / "runs" / p / n / "last.pt")["config"]
+                assert cfg["model"]["init_from"] == str(out / "runs" / p / "pretrain" / "last.pt")
+        compared = {(c["protocol"], c["b"]) for c in data["comparisons"]}
+        assert {(p, "cc-oracle") for p in PROTOCOLS} | {
+            (p, "bevnet-feet-only") for p in PROTOCOLS
+        } <= compared
+        for c in data["comparisons"]:
+            assert c["a"] == "bevnet" and c["chamfer_m"]["images"] == len(
+                splits["protocols"][c["protocol"]]["test"]
+            )
+            lo, hi = c["risk_iou_pct"]["ci95"]
+            assert lo <= c["risk_iou_pct"]["mean_difference"] <= hi
         stamps = {p: p.stat().st_mtime_ns for p in out.glob("runs/**/*") if p.is_file()}
 
         # A rerun trains nothing (no file of any run changes) and reports the same rows.
@@ -154,8 +234,6 @@ class TestStudy:
         assert json.loads((out / "study.json").read_text())["rows"] == data["rows"]
 
         # A larger budget continues every run from its checkpoint (a step budget keeps it short).
-        from sdca_models.training.checkpoint import load_checkpoint
-
         steps = {p: load_checkpoint(p)["progress"]["step"] for p in runs}
         more = [a if a != "0.02" else "20" for a in args]
         assert cli_main([*more, "--set", f"runtime.max_steps={max(steps.values()) + 1}"]) == 0

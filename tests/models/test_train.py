@@ -776,3 +776,66 @@ def test_kill_between_best_and_last_keeps_best_consistent(tiny_data, tmp_path, m
     rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
     flags = [(r["epoch"], r["best"]) for r in rows if r["kind"] == "epoch"]
     assert flags == [(1, True), (2, True), (3, False)]  # as an uninterrupted run logs them
+
+
+# --------------------------------------------------------------------------------------------------
+# model.init_from: a fresh run starting from another run's weights (sdca study's shared pretraining)
+# --------------------------------------------------------------------------------------------------
+
+
+class TestInitFrom:
+    @pytest.mark.parametrize("arch", [{}, {"group_transform": False, "single_head_plane": 1.75}])
+    def test_copies_the_weights_that_fit_and_keeps_the_rest(self, tiny_run, tiny_data, tmp_path, arch):
+        out, _, _, _ = tiny_run
+        src = load_checkpoint(out / "last.pt")["model"]
+        d = tiny_config(tiny_data, tmp_path / "init")
+        d["model"] = {"preset": "bevnet-tiny", "arch": arch, "init_from": str(out / "last.pt")}
+        cfg = config_from_dict(d)
+        seed_everything(cfg.seed)
+        fresh = build_model(cfg).state_dict()  # what the run would start from without init_from
+        trainer = Trainer(cfg)
+        trainer._setup()
+        got = trainer.model.state_dict()
+        fits = [k for k in got if k in src and src[k].shape == got[k].shape]
+        kept = [k for k in got if k not in fits]
+        assert fits and all(torch.equal(got[k], src[k]) for k in fits)
+        assert all(torch.equal(got[k], fresh[k]) for k in kept)
+        assert trainer.init_report == {"copied": len(fits), "kept": len(kept)}
+        if arch:  # one head plane: the source's plane attention has no place in this network
+            assert any(k.startswith("attention.") for k in set(src) - set(got))
+        assert not kept  # bevnet-tiny's own weights are all in the source (an ablation only removes)
+
+    def test_weights_the_source_lacks_keep_their_seeded_init(self, tiny_run, tiny_data, tmp_path):
+        from sdca_models.training.checkpoint import atomic_save
+
+        out, _, _, _ = tiny_run
+        ck = load_checkpoint(out / "last.pt")
+        part = {k: v for k, v in ck["model"].items() if not k.startswith("bev_decoder.")}
+        atomic_save({**ck, "model": part}, tmp_path / "part.pt")
+        d = tiny_config(tiny_data, tmp_path / "init")
+        d["model"] = {"preset": "bevnet-tiny", "init_from": str(tmp_path / "part.pt")}
+        cfg = config_from_dict(d)
+        seed_everything(cfg.seed)
+        fresh = build_model(cfg).state_dict()
+        trainer = Trainer(cfg)
+        trainer._setup()
+        got = trainer.model.state_dict()
+        dec = [k for k in got if k.startswith("bev_decoder.")]
+        assert dec and all(torch.equal(got[k], fresh[k]) for k in dec)
+        assert not all(torch.equal(got[k], ck["model"][k]) for k in dec if got[k].is_floating_point())
+        assert all(torch.equal(got[k], part[k]) for k in part)
+        assert trainer.init_report == {"copied": len(part), "kept": len(dec)}
+
+    def test_refuses_a_missing_file_and_a_foreign_network(self, tiny_data, tmp_path):
+        d = tiny_config(tiny_data, tmp_path / "init")
+        d["model"] = {"preset": "bevnet-tiny", "init_from": str(tmp_path / "nope.pt")}
+        with pytest.raises(ConfigError, match=r"model\.init_from: no such checkpoint"):
+            Trainer(config_from_dict(d))._setup()
+        from sdca_models.training.checkpoint import FORMAT, atomic_save
+
+        foreign = tmp_path / "foreign.pt"
+        blob = {"format": FORMAT, "kind": "weights", "config": {}, "model_config": {}, "progress": {}}
+        atomic_save({**blob, "model": {"w": torch.zeros(3)}}, foreign)
+        d["model"]["init_from"] = str(foreign)
+        with pytest.raises(ConfigError, match="not one weight fits"):
+            Trainer(config_from_dict(d))._setup()

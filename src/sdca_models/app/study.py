@@ -44,6 +44,7 @@ from typing import Any
 import torch
 
 __all__ = [
+    "COMPARED_WITH",
     "PAPER_TABLE1",
     "PROTOCOLS",
     "RECIPES",
@@ -57,6 +58,7 @@ __all__ = [
     "run_config",
     "run_study",
     "split_pretraining",
+    "study_comparisons",
     "study_json",
     "study_markdown",
     "study_plan",
@@ -386,6 +388,7 @@ class StudyResult:
     skipped: list[str] = field(default_factory=list)
     train_minutes: float = 0.0
     eval_minutes: float = 0.0
+    comparisons: list[dict[str, Any]] = field(default_factory=list)
 
 
 def run_study(
@@ -530,8 +533,48 @@ def run_study(
                 out / "study_maps.png", ds, model, checkpoint_magnification(ckpt), pictures, ecfg
             )
     bar.close()
+    result.comparisons = study_comparisons(out, result.rows)
     result.eval_minutes = (time.perf_counter() - t1) / 60.0
     return result
+
+
+#: The rows ``bevnet`` is compared with per image (:func:`study_comparisons`), besides every other
+#: BEV-Net row: the paper's competitors and the CC variants.
+COMPARED_WITH: tuple[str, ...] = (
+    "cc-oracle",
+    "cc-oracle-plain",
+    "det-pseudo-pred-pose",
+    "det-pseudo",
+    "det-hog",
+    "ivnet-head",
+    "ivnet-feet",
+)
+
+
+def study_comparisons(out: str | os.PathLike, rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """``bevnet`` minus each of :data:`COMPARED_WITH` and every other BEV-Net row, per protocol, on the
+    same test images: the mean difference of Chamfer D (m) and risk IoU (points) with its 95 %
+    paired-bootstrap interval (:func:`sdca_models.evaluation.compare.paired_bootstrap`), from the
+    evaluations' ``per_image.csv`` under ``out/eval``. Rows without a report are left out."""
+    from sdca_models.evaluation.compare import paired_bootstrap, read_per_image
+
+    out = Path(out)
+    found: list[dict[str, Any]] = []
+    for p in PROTOCOLS:
+        names = [str(r["name"]) for r in rows if r["protocol"] == p]
+        if "bevnet" not in names:
+            continue
+        others = [n for n in COMPARED_WITH if n in names]
+        others += [n for n in names if n != "bevnet" and n.startswith(("bevnet", "recipe-"))]
+        base = out / "eval" / p / "bevnet" / "per_image.csv"
+        if not base.is_file():
+            continue
+        a = read_per_image(base)
+        for n in others:
+            f = out / "eval" / p / n / "per_image.csv"
+            if f.is_file():
+                found.append({"a": "bevnet", "b": n, "protocol": p, **paired_bootstrap(a, read_per_image(f))})
+    return found
 
 
 # --------------------------------------------------------------------------------------------------
@@ -557,7 +600,9 @@ def machine_description(device: str = "cpu", note: str = "") -> str:
 
 def study_json(result: StudyResult, machine: str, command: str) -> dict[str, Any]:
     """``{"rows": [{"name", "protocol", "chamfer_m", "dn_pct", "risk_iou_pct", "bev_mse",
-    "global_risk_mse", "images"}, ...], "machine", "command", "minutes"}``.
+    "global_risk_mse", "images"}, ...], "machine", "command", "minutes", "comparisons"}``; a comparison
+    is :func:`study_comparisons`' record (``a``, ``b``, ``protocol``, ``chamfer_m`` and ``risk_iou_pct``
+    each with ``mean_difference``, ``ci95``, ``significant``, ``a_better_images``, ``images``).
 
     ``bev_mse`` and ``global_risk_mse`` are the plain means (not ×1e-7 / ×1e-4); a value that is not
     finite is ``null``; ``minutes`` is the training wall time of all runs together (from their
@@ -568,6 +613,7 @@ def study_json(result: StudyResult, machine: str, command: str) -> dict[str, Any
         "machine": machine,
         "command": command,
         "minutes": round(result.train_minutes, 3),
+        "comparisons": result.comparisons,
     }
 
 
@@ -600,6 +646,29 @@ def study_markdown(result: StudyResult, machine: str, command: str, budget_minut
                 f"| {row_type(r['name'])} | {r['name']} | {_cell(bev, '.2f')} | {chamfer} "
                 f"| {_cell(r['risk_iou_pct'], '.2f')} | {_cell(grisk, '.2f')} | {r['images']} |"
             )
+        lines.append("")
+    if result.comparisons:
+        lines += [
+            "## Paired comparisons (bevnet minus the row, same test images)",
+            "",
+            "Mean per-image difference and its 95 % paired-bootstrap interval; * where the interval "
+            "excludes 0. Chamfer D: negative = bevnet better; risk IoU: positive = bevnet better.",
+            "",
+            "| Protocol | bevnet minus | Δ Chamfer D (m) | bevnet closer on | Δ risk IoU (points) "
+            "| bevnet higher on |",
+            "|---|---|---:|---:|---:|---:|",
+        ]
+        for c in result.comparisons:
+            cells = []
+            for k in ("chamfer_m", "risk_iou_pct"):
+                v = c[k]
+                lo, hi = v["ci95"]
+                star = "*" if v["significant"] else ""
+                cells += [
+                    f"{v['mean_difference']:+.2f}{star} [{lo:+.2f}, {hi:+.2f}]",
+                    f"{v['a_better_images']} / {v['images']}",
+                ]
+            lines.append(f"| {c['protocol']} | {c['b']} | " + " | ".join(cells) + " |")
         lines.append("")
     if result.skipped:
         lines += ["Rows not run:", "", *(f"- {s}" for s in result.skipped), ""]
