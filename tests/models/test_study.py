@@ -210,6 +210,7 @@ class TestStudy:
         for title in ("Mixed", "Scene-disjoint"):
             assert [r[1] for r in _table_rows(md, title)] == names
         assert (out / "study_maps.png").stat().st_size > 0
+        assert (out / "study_curves.png").stat().st_size > 0
         runs = sorted(out.glob("runs/*/*/last.pt"))
         assert len(runs) == 3 * len(PROTOCOLS)  # the shared pretraining, bevnet, bevnet-feet-only
         for p in PROTOCOLS:  # every row starts from its own protocol's pretraining

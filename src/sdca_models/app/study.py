@@ -10,12 +10,24 @@ The rows (issue 15):
   name; the baselines that need a model (:data:`~sdca_models.evaluation.baselines.MODEL_BASELINES`: the
   predicted pose, IV-Net head and feet) use that protocol's ``bevnet`` run.
 
-**Budget.** ``budget`` minutes of training wall time, split equally over the runs (12 with the five
-ablations): each run gets ``runtime.max_minutes = budget / runs`` and stops with a checkpoint at the end
+**Shared pretraining.** The recipe's leading stages that never train the BEV branch (pretraining the
+head, feet and pose branches, paper §5.1) are trained once per protocol (``runs/<protocol>/pretrain``);
+every BEV-Net row of that protocol starts from its weights (``model.init_from``) and runs the remaining
+stages, its learning rate continued where the pretraining left it (:func:`split_pretraining`). The rows
+differ only in their BEV branch, so this is what one run per row would do in its first stages, once.
+
+**Recipe rows** (``recipes=True``): the 2 × 2 of issue 15, AdamW's weight decay (0.01 ours, 1e-5 the
+authors') × the BEV-stage schedule (ours, the authors'), on the mixed protocol at equal epochs
+(:data:`RECIPES`; ``bevnet`` is the fourth cell).
+
+**Budget.** ``budget`` minutes of training wall time, split equally over the runs (the pretraining runs
+included): each run gets ``runtime.max_minutes = budget / runs`` and stops with a checkpoint at the end
 of the first step past it (so the total may exceed the budget by up to a step per run), or earlier when
 its stages end. Evaluation is not counted. The recipe is a training config (``--config``);
 the default, :func:`study_recipe`, is the acceptance run's (``configs/acceptance-small.toml``): 5 epochs of
-pretraining, 1 epoch of the BEV branch with the GT pose, then joint training that the budget ends.
+pretraining, 1 epoch of the BEV branch with the GT pose, then joint training that the budget ends. A
+recipe in fixed epochs (``configs/study-144.toml``) makes the budget a cap only, so that every row gets
+the same steps whatever else the machine runs.
 
 **Resumable.** Everything lives under ``out``: ``runs/<protocol>/<row>/`` (a training run,
 :mod:`sdca_models.training.trainer`), ``eval/<protocol>/<row>/`` (an ``sdca evaluate`` report,
@@ -23,9 +35,11 @@ pretraining, 1 epoch of the BEV branch with the GT pose, then joint training tha
 share of the budget (bit for bit, ``Trainer(resume=True)``), leaves a finished one alone, and reuses an
 evaluation whose checkpoint has not changed; a larger ``budget`` continues every run.
 
-**Outputs** in ``out``: ``study.md`` (Table 1's layout per protocol, the paper's numbers beside as a
-reference block), ``study.json`` (:func:`study_json`) and ``study_maps.png`` (BEV and risk maps of a few
-test images, paper Fig. 7, :func:`draw_study_figure`).
+**Outputs** in ``out``: ``study.md`` (Table 1's layout per protocol, the paired comparisons of
+``bevnet`` with the other rows, the paper's numbers beside as a reference block), ``study.json``
+(:func:`study_json`), ``study_maps.png`` (BEV and risk maps of a few test images, paper Fig. 7,
+:func:`draw_study_figure`) and ``study_curves.png`` (validation scores per epoch of every BEV-Net row,
+:func:`draw_study_curves`).
 """
 
 from __future__ import annotations
@@ -51,6 +65,7 @@ __all__ = [
     "StudyResult",
     "authors_bev_stage",
     "bevnet_rows",
+    "draw_study_curves",
     "draw_study_figure",
     "machine_description",
     "recipe_config",
@@ -471,6 +486,7 @@ def run_study(
         if n == "pretrain" and not state.get("finished"):
             log(f"sdca study: {p}/pretrain stopped at its budget share before its epochs ended")
     result.train_minutes = sum(float(r["wall_time_s"]) for r in result.runs.values()) / 60.0
+    draw_study_curves(out / "study_curves.png", out, plans)
 
     t1 = time.perf_counter()
     ecfg = EvalConfig()
@@ -748,6 +764,62 @@ def draw_study_figure(
     )
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def draw_study_curves(
+    path: str | os.PathLike, out: str | os.PathLike, plans: Mapping[str, Sequence[str]]
+) -> Path | None:
+    """Validation Chamfer D and risk IoU per epoch of every BEV-Net row (its ``epochs.csv``), one panel
+    pair per protocol: how far each row got within the budget and whether it was still improving. Epochs
+    count from the start of the shared pretraining, whose own epochs (no BEV output yet) are not drawn.
+    None when no run has an epoch yet."""
+    import csv
+
+    from sdca_models.plotting import plt as _plt
+    from sdca_models.plotting import save_figure
+
+    out = Path(out)
+    curves: dict[str, dict[str, tuple[list[int], list[float], list[float]]]] = {}
+    for p in PROTOCOLS:
+        for n in plans.get(p, []):
+            f = out / "runs" / p / n / "epochs.csv"
+            if not f.is_file():
+                continue
+            with f.open(newline="") as fh:
+                rows = [r for r in csv.DictReader(fh) if r.get("kind") == "epoch" and r.get("val/chamfer")]
+            pre = _epochs_of(out / "runs" / p / "pretrain" / "epochs.csv")
+            e = [pre + int(r["epoch"]) for r in rows]
+            ch = [float(r["val/chamfer"]) for r in rows]
+            iou = [100.0 * float(r["val/risk_iou"]) for r in rows]
+            curves.setdefault(p, {})[n] = (e, ch, iou)
+    if not curves:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(len(curves), 2, figsize=(10, 3.4 * len(curves)), squeeze=False)
+    for i, (p, rows) in enumerate(curves.items()):
+        for n, (e, ch, iou) in rows.items():
+            style = "-" if n == "bevnet" else ("--" if n.startswith("recipe-") else ":")
+            axes[i, 0].plot(e, ch, style, marker="o", ms=3, label=n, lw=2 if n == "bevnet" else 1.2)
+            axes[i, 1].plot(e, iou, style, marker="o", ms=3, label=n, lw=2 if n == "bevnet" else 1.2)
+        axes[i, 0].set_ylabel(f"{p}: validation Chamfer D (m)")
+        axes[i, 1].set_ylabel(f"{p}: validation risk IoU (%)")
+        for a in axes[i]:
+            a.set_xlabel("epoch (pretraining included)")
+            a.grid(alpha=0.3)
+        axes[i, 1].legend(fontsize=7, loc="best")
+    fig.suptitle("BEV-Net rows within the study's budget: validation scores per epoch", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _epochs_of(path: Path) -> int:
+    """Epochs of a finished run's ``epochs.csv`` (0 when absent)."""
+    import csv
+
+    if not path.is_file():
+        return 0
+    with path.open(newline="") as fh:
+        return sum(1 for r in csv.DictReader(fh) if r.get("kind") == "epoch")
 
 
 def write_outputs(
