@@ -36,12 +36,18 @@ _TRAIN = [
 #: Options appended per subcommand (``sdca SUB`` or ``torchrun ... -m sdca_models SUB``).
 TINY: dict[str, list[str]] = {
     "demo": ["--scenes", "1", "--images-per-scene", "2", "--pictures", "1", "--quiet"],
-    "synth": ["--num-scenes", "2", "--images-per-scene", "6", "--image-size", "64", "96", "--quiet"],
+    # 4 scenes: the fewest that give the scene-disjoint protocol a test scene (sdca study scores it).
+    "synth": ["--num-scenes", "4", "--images-per-scene", "3", "--image-size", "64", "96", "--quiet"],
     "train": _TRAIN,
     "evaluate": ["--max-images", "4"],
     "model-info": [],
     "analyze": ["--size", "64", "96", "--pictures", "1", "--quiet"],
     "calibrate": ["--image-size", "64", "96", "--quiet"],
+    # bevnet alone (no ablation rows), a few steps per run: the study's whole path, every baseline included.
+    "study": [
+        *("--budget", "0.05", "--preset", "bevnet-tiny", "--ablations", "--pictures", "1", "--quiet"),
+        *("--set", "data.batch_size=2", "--set", "data.val_max_images=2", "--set", "log.plot=false"),
+    ],
 }
 
 

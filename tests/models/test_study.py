@@ -160,6 +160,15 @@ class TestUserErrors:
         assert cli_main([*args, "--set", "optim.lr=-1"]) == 2
         assert "optim.lr" in capsys.readouterr().err
 
+    def test_a_protocol_without_test_images_is_refused_before_training(self, tiny_data, tmp_path, capsys):
+        splits = json.loads((tiny_data / "splits.json").read_text())["protocols"]
+        assert not splits["scene"]["test"]  # 2 scenes: none left for a scene-disjoint test part
+        args = ["study", "--data", str(tiny_data), "--budget", "1", "--out", str(tmp_path / "s")]
+        rc = cli_main(args)
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1 and "--data" in err and "'scene' protocol" in err
+        assert not (tmp_path / "s").exists()
+
 
 # --------------------------------------------------------------------------------------------------
 # The whole study on tiny data (trains: isolated, slow)

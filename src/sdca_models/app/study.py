@@ -62,6 +62,7 @@ __all__ = [
     "PAPER_TABLE1",
     "PROTOCOLS",
     "RECIPES",
+    "StudyDataError",
     "StudyResult",
     "authors_bev_stage",
     "bevnet_rows",
@@ -394,6 +395,10 @@ def _finite(v: float) -> float | None:
     return float(v) if math.isfinite(float(v)) else None
 
 
+class StudyDataError(ValueError):
+    """The data set cannot make the study's table (a protocol without test images)."""
+
+
 @dataclass
 class StudyResult:
     """What :func:`run_study` found: one row per (name, protocol), the runs' states, the times."""
@@ -477,6 +482,12 @@ def run_study(
             )
     first = next(iter(pre_cfgs.values())) if pre_cfgs else next(iter(cfgs.values()))
     ensure_data(first, progress=progress)
+    for p in PROTOCOLS:  # before any training: a protocol without test images makes no table
+        if len(CityUHKBEV(data, split="test", protocol=p)) == 0:
+            raise StudyDataError(
+                f"{data}: the {p!r} protocol's test part holds no image (too few scenes for a "
+                "scene-disjoint split? the study needs at least 4)"
+            )
     result = StudyResult(rows=[])
 
     jobs = [((("pretrain", p), c)) for p, c in pre_cfgs.items()] + list(cfgs.items())
@@ -497,8 +508,6 @@ def run_study(
     bar = tqdm(total=len(jobs), desc="study: evaluate", disable=not progress)
     for p in PROTOCOLS:
         ds = CityUHKBEV(data, split="test", protocol=p)
-        if len(ds) == 0:
-            raise ValueError(f"{data}: the {p!r} protocol's test part holds no image")
         models: dict[str, tuple[Any, dict[str, Any], str]] = {}
         for n in [*baselines, *plans[p]]:
             bar.set_postfix_str(f"{p}/{n}")
