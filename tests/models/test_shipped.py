@@ -90,9 +90,16 @@ def test_the_recipe_in_the_repository_is_the_shipped_run():
 
     want = config_to_dict(config_from_dict(read_config_file(ROOT / "configs" / "bevnet-shipped.toml")))
     _, ckpt = shipped.load_shipped_model()
-    assert ckpt["config"] == want
+
+    def resolved(d: dict) -> dict:  # settings added since the run take their defaults
+        return config_to_dict(config_from_dict(d))
+
+    # Every setting the run recorded is the file's, and the file's resolved config is the run's.
+    assert all(ckpt["config"][k] == want[k] for k in ckpt["config"] if k != "model")
+    assert all(v == want["model"][k] for k, v in ckpt["config"]["model"].items())
+    assert resolved(ckpt["config"]) == want
     m = _manifest()["training"]
-    assert m["config"] == want and m["data_seed"] == want["synth"]["seed"]
+    assert resolved(m["config"]) == want and m["data_seed"] == want["synth"]["seed"]
     assert m["command"] == "sdca train configs/bevnet-shipped.toml"
     model_md = (ROOT / "docs" / "model.md").read_text()
     assert m["command"] in model_md and m["data_command"] in model_md
