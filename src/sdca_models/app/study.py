@@ -79,6 +79,7 @@ __all__ = [
     "study_markdown",
     "study_plan",
     "study_recipe",
+    "study_tables",
     "write_outputs",
 ]
 
@@ -646,24 +647,23 @@ def _cell(v: float | None, fmt: str) -> str:
     return "n/a" if v is None else format(v, fmt)
 
 
-def study_markdown(result: StudyResult, machine: str, command: str, budget_minutes: float) -> str:
-    """``study.md``: Table 1's layout per protocol, the paper's Table 1 beside as a reference block."""
-    lines = [
-        "# Table 1 study (`sdca study`)",
-        "",
-        f"- command: `{command}`",
-        f"- machine: {machine}",
-        f"- training: {result.train_minutes:.1f} min of wall time over {len(result.runs)} runs (budget "
-        f"{budget_minutes:g} min, split equally); evaluation {result.eval_minutes:.1f} min",
-        "",
-    ]
-    head = (
-        "| Type | Method | BEV heatmap MSE ×1e-7 ↓ | Chamfer D (m) / D_n % ↓ | Local risk IoU % ↑ "
-        "| Global risk MSE ×1e-4 ↓ | images |"
-    )
+_TABLE_HEAD = (
+    "| Type | Method | BEV heatmap MSE ×1e-7 ↓ | Chamfer D (m) / D_n % ↓ | Local risk IoU % ↑ "
+    "| Global risk MSE ×1e-4 ↓ | images |"
+)
+
+
+def study_tables(
+    rows: Sequence[Mapping[str, Any]], comparisons: Sequence[Mapping[str, Any]] = (), heading: str = "##"
+) -> str:
+    """The study's tables in Markdown: Table 1's layout per protocol (``rows`` of :func:`study_json`),
+    then the paired comparisons; ``heading`` is the sections' Markdown level. ``docs/results.md`` holds
+    this text of the committed ``study.json`` (a test compares them)."""
+    head = _TABLE_HEAD
+    lines: list[str] = []
     for p in PROTOCOLS:
-        lines += [f"## {_PROTOCOL_TITLES[p]}", "", head, "|---|---|---:|---:|---:|---:|---:|"]
-        for r in (r for r in result.rows if r["protocol"] == p):
+        lines += [f"{heading} {_PROTOCOL_TITLES[p]}", "", head, "|---|---|---:|---:|---:|---:|---:|"]
+        for r in (r for r in rows if r["protocol"] == p):
             bev = None if r["bev_mse"] is None else r["bev_mse"] * 1e7
             grisk = None if r["global_risk_mse"] is None else r["global_risk_mse"] * 1e4
             chamfer = f"{_cell(r['chamfer_m'], '.2f')} / {_cell(r['dn_pct'], '.1f')}"
@@ -672,9 +672,9 @@ def study_markdown(result: StudyResult, machine: str, command: str, budget_minut
                 f"| {_cell(r['risk_iou_pct'], '.2f')} | {_cell(grisk, '.2f')} | {r['images']} |"
             )
         lines.append("")
-    if result.comparisons:
+    if comparisons:
         lines += [
-            "## Paired comparisons (bevnet minus the row, same test images)",
+            f"{heading} Paired comparisons (bevnet minus the row, same test images)",
             "",
             "Mean per-image difference and its 95 % paired-bootstrap interval; * where the interval "
             "excludes 0. Chamfer D: negative = bevnet better; risk IoU: positive = bevnet better.",
@@ -683,7 +683,7 @@ def study_markdown(result: StudyResult, machine: str, command: str, budget_minut
             "| bevnet higher on |",
             "|---|---|---:|---:|---:|---:|",
         ]
-        for c in result.comparisons:
+        for c in comparisons:
             cells = []
             for k in ("chamfer_m", "risk_iou_pct"):
                 v = c[k]
@@ -695,6 +695,22 @@ def study_markdown(result: StudyResult, machine: str, command: str, budget_minut
                 ]
             lines.append(f"| {c['protocol']} | {c['b']} | " + " | ".join(cells) + " |")
         lines.append("")
+    return "\n".join(lines)
+
+
+def study_markdown(result: StudyResult, machine: str, command: str, budget_minutes: float) -> str:
+    """``study.md``: Table 1's layout per protocol, the paper's Table 1 beside as a reference block."""
+    lines = [
+        "# Table 1 study (`sdca study`)",
+        "",
+        f"- command: `{command}`",
+        f"- machine: {machine}",
+        f"- training: {result.train_minutes:.1f} min of wall time over {len(result.runs)} runs (budget "
+        f"{budget_minutes:g} min, split equally); evaluation {result.eval_minutes:.1f} min",
+        "",
+    ]
+    lines += study_tables(result.rows, result.comparisons).splitlines()
+    head = _TABLE_HEAD
     if result.skipped:
         lines += ["Rows not run:", "", *(f"- {s}" for s in result.skipped), ""]
     lines += [
