@@ -66,10 +66,9 @@ class TestOutputs:
         ]
         result = StudyResult(rows=rows, train_minutes=1.25)
         data = study_json(result, "machine X", "sdca study ...")
-        # The schema, plus the paired comparisons.
-        assert (
-            set(data) == {"rows", "machine", "command", "minutes", "comparisons"} and data["minutes"] == 1.25
-        )
+        # The schema, plus the paired comparisons and the image size.
+        assert set(data) == {"rows", "machine", "command", "minutes", "comparisons", "image_size"}
+        assert data["minutes"] == 1.25 and data["image_size"] is None
         md = study_markdown(result, "machine X", "sdca study ...", 2.0)
         for title in ("Mixed", "Scene-disjoint"):
             body = _table_rows(md, title)
@@ -200,7 +199,8 @@ class TestStudy:
         assert cli_main(args) == 0
         capsys.readouterr()
         data = json.loads((out / "study.json").read_text())
-        assert set(data) == {"rows", "machine", "command", "minutes", "comparisons"}
+        assert set(data) == {"rows", "machine", "command", "minutes", "comparisons", "image_size"}
+        assert data["image_size"] == [64, 96]
         assert data["command"].startswith("sdca study --data ") and "--budget 0.02" in data["command"]
         assert isinstance(data["machine"], str) and data["minutes"] > 0
         names = [*BASELINES, *APP_BASELINES, "bevnet", "bevnet-feet-only"]  # det-hog: the real detector

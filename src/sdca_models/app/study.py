@@ -410,6 +410,7 @@ class StudyResult:
     train_minutes: float = 0.0
     eval_minutes: float = 0.0
     comparisons: list[dict[str, Any]] = field(default_factory=list)
+    image_size: tuple[int, int] | None = None
 
 
 def run_study(
@@ -490,6 +491,7 @@ def run_study(
                 "scene-disjoint split? the study needs at least 4)"
             )
     result = StudyResult(rows=[])
+    result.image_size = tuple(int(v) for v in CityUHKBEV(data)[0]["image"].shape[-2:])
 
     jobs = [((("pretrain", p), c)) for p, c in pre_cfgs.items()] + list(cfgs.items())
     for (n, p), cfg in tqdm(jobs, desc="study: train", disable=not progress):
@@ -626,7 +628,8 @@ def machine_description(device: str = "cpu", note: str = "") -> str:
 
 def study_json(result: StudyResult, machine: str, command: str) -> dict[str, Any]:
     """``{"rows": [{"name", "protocol", "chamfer_m", "dn_pct", "risk_iou_pct", "bev_mse",
-    "global_risk_mse", "images"}, ...], "machine", "command", "minutes", "comparisons"}``; a comparison
+    "global_risk_mse", "images"}, ...], "machine", "command", "minutes", "comparisons", "image_size"}``
+    (``image_size`` the data's ``[H, W]``); a comparison
     is :func:`study_comparisons`' record (``a``, ``b``, ``protocol``, ``chamfer_m`` and ``risk_iou_pct``
     each with ``mean_difference``, ``ci95``, ``significant``, ``a_better_images``, ``images``).
 
@@ -640,6 +643,7 @@ def study_json(result: StudyResult, machine: str, command: str) -> dict[str, Any
         "command": command,
         "minutes": round(result.train_minutes, 3),
         "comparisons": result.comparisons,
+        "image_size": list(result.image_size) if result.image_size else None,
     }
 
 
