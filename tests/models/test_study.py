@@ -131,6 +131,26 @@ class TestRecipeAndPretraining:
         assert study_plan(self.BASE, ["feet-only"]) == {p: ["bevnet", "bevnet-feet-only"] for p in PROTOCOLS}
 
 
+def test_the_long_run_is_the_committed_studys_bevnet_row_longer():
+    """configs/study-144-bevnet-long.toml (docs/results.md, past the budget) is the config sdca study
+    gives the bevnet row of configs/study-144.toml, but for its joint epochs, snapshots and budget."""
+    from sdca_models.training.config import config_from_dict, config_to_dict, read_config_file
+
+    root = Path(__file__).resolve().parents[2] / "configs"
+    base = read_config_file(root / "study-144.toml")
+    _, rest = split_pretraining(base)
+    rest = {**rest, "model": {**rest.get("model", {}), "init_from": "runs/study/runs/mixed/pretrain/last.pt"}}
+    row = config_to_dict(run_config(rest, "bevnet", "mixed", "data/synth-144", "runs/study", 15.0))
+    long = config_to_dict(config_from_dict(read_config_file(root / "study-144-bevnet-long.toml")))
+    assert long["stages"][1]["epochs"] == 15 and row["stages"][1]["epochs"] == 5
+    assert long["optim"]["lr"] == pytest.approx(row["optim"]["lr"], rel=1e-9)
+    for d in (row, long):
+        d["stages"][1]["epochs"] = d["optim"]["lr"] = None
+        for key in ("out_dir", "checkpoint", "log", "runtime"):
+            d.pop(key)
+    assert long == row
+
+
 class TestUserErrors:
     @pytest.mark.parametrize("budget", ["0", "-1", "nan"])
     def test_budget_must_be_positive(self, tiny_data, tmp_path, capsys, budget):
