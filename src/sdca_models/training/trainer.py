@@ -74,7 +74,15 @@ from sdca_models.training.runlog import RunLog
 from sdca_models.training.runtime import use_channels_last
 from sdca_models.training.stages import EpochPlan, plan_epoch, trainable_parts
 
-__all__ = ["Trainer", "build_model", "init_from_checkpoint", "model_parts", "run_files", "seed_everything", "train"]
+__all__ = [
+    "Trainer",
+    "build_model",
+    "init_from_checkpoint",
+    "model_parts",
+    "run_files",
+    "seed_everything",
+    "train",
+]
 
 
 #: Settings a resumed run may change without changing what it computes (budgets, display).
