@@ -66,6 +66,7 @@ __all__ = [
     "StudyResult",
     "authors_bev_stage",
     "bevnet_rows",
+    "check_test_parts",
     "draw_study_curves",
     "draw_study_figure",
     "machine_description",
@@ -400,6 +401,22 @@ class StudyDataError(ValueError):
     """The data set cannot make the study's table (a protocol without test images)."""
 
 
+def check_test_parts(data: str | os.PathLike) -> None:
+    """Refuse a data set that cannot make the study's table: every protocol needs test images.
+
+    Raises:
+        StudyDataError: the first protocol whose test part is empty.
+    """
+    from sdca_models.data import CityUHKBEV
+
+    for p in PROTOCOLS:
+        if len(CityUHKBEV(data, split="test", protocol=p)) == 0:
+            raise StudyDataError(
+                f"{data}: the {p!r} protocol's test part holds no image (too few scenes for a "
+                "scene-disjoint split? the study needs at least 4)"
+            )
+
+
 @dataclass
 class StudyResult:
     """What :func:`run_study` found: one row per (name, protocol), the runs' states, the times."""
@@ -484,12 +501,7 @@ def run_study(
             )
     first = next(iter(pre_cfgs.values())) if pre_cfgs else next(iter(cfgs.values()))
     ensure_data(first, progress=progress)
-    for p in PROTOCOLS:  # before any training: a protocol without test images makes no table
-        if len(CityUHKBEV(data, split="test", protocol=p)) == 0:
-            raise StudyDataError(
-                f"{data}: the {p!r} protocol's test part holds no image (too few scenes for a "
-                "scene-disjoint split? the study needs at least 4)"
-            )
+    check_test_parts(data)  # before any training: a protocol without test images makes no table
     result = StudyResult(rows=[])
     result.image_size = tuple(int(v) for v in CityUHKBEV(data)[0]["image"].shape[-2:])
 
@@ -802,7 +814,6 @@ def draw_study_curves(
     pair per protocol: how far each row got within the budget and whether it was still improving. Epochs
     count from the start of the shared pretraining, whose own epochs (no BEV output yet) are not drawn.
     None when no run has an epoch yet."""
-    import csv
 
     from sdca_models.plotting import plt as _plt
     from sdca_models.plotting import save_figure
@@ -810,13 +821,11 @@ def draw_study_curves(
     out = Path(out)
     curves: dict[str, dict[str, tuple[list[int], list[float], list[float]]]] = {}
     for p in PROTOCOLS:
+        pre = len(_epoch_rows(out / "runs" / p / "pretrain" / "epochs.csv"))
         for n in plans.get(p, []):
-            f = out / "runs" / p / n / "epochs.csv"
-            if not f.is_file():
+            rows = [r for r in _epoch_rows(out / "runs" / p / n / "epochs.csv") if r.get("val/chamfer")]
+            if not rows:
                 continue
-            with f.open(newline="") as fh:
-                rows = [r for r in csv.DictReader(fh) if r.get("kind") == "epoch" and r.get("val/chamfer")]
-            pre = _epochs_of(out / "runs" / p / "pretrain" / "epochs.csv")
             e = [pre + int(r["epoch"]) for r in rows]
             ch = [float(r["val/chamfer"]) for r in rows]
             iou = [100.0 * float(r["val/risk_iou"]) for r in rows]
@@ -841,14 +850,14 @@ def draw_study_curves(
     return save_figure(fig, path)
 
 
-def _epochs_of(path: Path) -> int:
-    """Epochs of a finished run's ``epochs.csv`` (0 when absent)."""
+def _epoch_rows(path: Path) -> list[dict[str, str]]:
+    """The epoch records of a run's ``epochs.csv`` (none when it is absent)."""
     import csv
 
     if not path.is_file():
-        return 0
+        return []
     with path.open(newline="") as fh:
-        return sum(1 for r in csv.DictReader(fh) if r.get("kind") == "epoch")
+        return [r for r in csv.DictReader(fh) if r.get("kind") == "epoch"]
 
 
 def write_outputs(

@@ -102,14 +102,10 @@ def _run(args: argparse.Namespace) -> int:
             f"{args.config or '--set'}: {exc}" if args.config or args.set else str(exc)
         ) from None
     if synth is None:  # the data exist: refuse a table it cannot make before writing anything
-        from sdca_models.data import CityUHKBEV
-
-        for p in study.PROTOCOLS:
-            if len(CityUHKBEV(data, split="test", protocol=p)) == 0:
-                raise UsageError(
-                    f"--data: {data}: the {p!r} protocol's test part holds no image (too few scenes for a "
-                    "scene-disjoint split? the study needs at least 4)"
-                )
+        try:
+            study.check_test_parts(data)
+        except study.StudyDataError as exc:
+            raise UsageError(f"--data: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)
     progress = not args.quiet
     try:
