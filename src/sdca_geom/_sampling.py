@@ -32,6 +32,8 @@ _REDUCED = (torch.float16, torch.bfloat16)
 #: Tables of at most this many pixel rows are indexed with int32 (half the index memory), larger ones
 #: with int64.
 _INT32_ROWS = 2**31 - 1
+#: Tables of at most this many rows have their taps sorted as int16 keys (:func:`_scatter_plan`).
+_INT16_ROWS = 2**15 - 1
 
 
 class Projection(NamedTuple):
@@ -257,23 +259,18 @@ def _pixel_rows(features: Tensor) -> Tensor:
     return rows.reshape(B * H * W, C).contiguous()
 
 
-def _bag_offsets(rows: Tensor, n: int, counting: bool | None = None) -> Tensor:
+def _bag_offsets(rows: Tensor, n: int, dtype: torch.dtype | None = None) -> Tensor:
     """Start of each of the ``n`` bags in the sorted row indices ``rows`` (empty bags included).
 
-    Counting (``bincount`` + ``cumsum``) is the faster on the CPU; binary search (``searchsorted``) is
-    deterministic on CUDA, where ``bincount`` raises under ``torch.use_deterministic_algorithms(True)``,
-    and its output size does not depend on the data (what :func:`torch.compile` needs). ``counting``
-    picks one (default: counting on the CPU in eager mode).
+    A binary search (``searchsorted``) of the sorted rows: deterministic on every device (on CUDA
+    ``bincount`` raises under ``torch.use_deterministic_algorithms(True)``), of a size that does not
+    depend on the data (what :func:`torch.compile` needs), and on the CPU faster than counting with
+    ``bincount`` + ``cumsum`` (B 1: 0.18 vs 0.33 ms; the BEV-Net workload: 1.6 vs 2.5 ms).
+    ``dtype``: the offsets' (default ``rows``'s).
     """
-    if counting is None:
-        counting = rows.device.type == "cpu" and not torch.compiler.is_compiling()
-    if not counting:
-        starts = torch.arange(n, dtype=rows.dtype, device=rows.device)
-        return torch.searchsorted(rows, starts, out_int32=rows.dtype == torch.int32)
-    counts = torch.bincount(rows, minlength=n)
-    offsets = torch.zeros(n, dtype=rows.dtype, device=rows.device)
-    torch.cumsum(counts[:-1], 0, out=offsets[1:])
-    return offsets
+    dtype = rows.dtype if dtype is None else dtype
+    starts = torch.arange(n, dtype=rows.dtype, device=rows.device)
+    return torch.searchsorted(rows, starts, out_int32=dtype == torch.int32).to(dtype)
 
 
 def _scatter_plan(idx: Tensor, rows: int) -> Scatter:
@@ -284,9 +281,17 @@ def _scatter_plan(idx: Tensor, rows: int) -> Scatter:
     (:class:`sdca_geom.BEVWarpPlan`) keep them.
     """
     flat = idx.reshape(-1)
-    keys, order = torch.sort(flat, stable=True)  # stable: a fixed summation order per row
-    bags = torch.div(order, idx.shape[1], rounding_mode="floor").to(flat.dtype)
-    return Scatter(order, bags, _bag_offsets(keys, rows))
+    if rows <= _INT16_ROWS and flat.device.type == "cpu" and not torch.compiler.is_compiling():
+        # The radix sort's passes and memory halve with 16-bit keys (110 592 taps: 0.9 vs 1.6 ms).
+        keys, order = torch.sort(flat.to(torch.int16), stable=True)  # stable: a fixed order per row
+    else:
+        keys, order = torch.sort(flat, stable=True)
+    k = idx.shape[1]
+    if k & (k - 1) == 0:  # a shift: integer division is ~5× slower (B 1: 0.05 vs 0.26 ms)
+        bags = order.to(flat.dtype, copy=True).bitwise_right_shift_(k.bit_length() - 1)
+    else:
+        bags = torch.div(order, k, rounding_mode="floor").to(flat.dtype)
+    return Scatter(order, bags, _bag_offsets(keys, rows, dtype=flat.dtype))
 
 
 class _GatherGrad(torch.autograd.Function):
@@ -324,17 +329,53 @@ class _GatherGrad(torch.autograd.Function):
         if ctx.needs_input_grad[1]:
             order, bags, offsets = scatter if ctx.has_scatter else _scatter_plan(idx, ctx.rows)
             grad_table = F.embedding_bag(
-                bags, grad, offsets, mode="sum", per_sample_weights=wts.reshape(-1)[order]
+                bags, grad, offsets, mode="sum", per_sample_weights=wts.reshape(-1).index_select(0, order)
             )
         if ctx.needs_input_grad[3]:
-            n, k = idx.shape
-            flat = idx.reshape(-1)
-            offsets = torch.arange(0, n * k, k, dtype=flat.dtype, device=flat.device)
-            bag_of = torch.arange(n * k, dtype=flat.dtype, device=flat.device).div_(k, rounding_mode="floor")
-            grad_wts = torch.ops.aten._embedding_bag_per_sample_weights_backward(
-                grad, table, flat, offsets, bag_of, 0, -1
-            ).view(n, k)
+            grad_wts = _tap_dots(grad, table, idx, wts)
         return grad, grad_table, None, grad_wts, None
+
+
+#: Tables of at most this many channels get the tap weights' gradient from MKL's sampled product
+#: (:func:`_tap_dots`): B 1, C 64: 1.0-1.3 against 2.6-2.9 ms for embedding_bag's kernel; B 8, C 512
+#: (the BEV-Net workload): 52-65 against 44-55 ms.
+_SAMPLED_MAX_CHANNELS = 128
+
+
+def _tap_dots(grad: Tensor, table: Tensor, idx: Tensor, wts: Tensor) -> Tensor:
+    """The tap weights' gradient ``<grad[n], table[idx[n, k]]>``: ``(N, k)``.
+
+    ``embedding_bag``'s own kernel (``_embedding_bag_per_sample_weights_backward``, what its autograd
+    calls) makes one BLAS dot call per tap, whose fixed cost dominates at few channels. There the same
+    dots are the sampled product ``(grad @ table^T)`` at the taps' positions (a CSR pattern of the taps,
+    built without copies), one parallel kernel. Under ``create_graph`` or :func:`torch.compile`, on
+    accelerators, for reduced precision and for wide tables, ``embedding_bag``'s kernel (PyTorch does
+    not differentiate it, so a second derivative through it raises, as documented).
+    """
+    n, k = idx.shape
+    flat = idx.reshape(-1)
+    if (
+        not torch.is_grad_enabled()
+        and not torch.compiler.is_compiling()
+        and _MKL
+        and table.device.type == "cpu"
+        and table.dtype in (torch.float32, torch.float64)
+        and grad.dtype == table.dtype
+        and table.shape[1] <= _SAMPLED_MAX_CHANNELS
+        and n > 0
+    ):
+        crow = torch.arange(0, n * k + 1, k, dtype=flat.dtype, device=flat.device)
+        with warnings.catch_warnings():  # "sparse CSR support is in beta": a stable op for this use
+            warnings.simplefilter("ignore", UserWarning)
+            pattern = torch.sparse_csr_tensor(
+                crow, flat, wts.detach().reshape(-1), size=(n, table.shape[0]), check_invariants=False
+            )
+            return torch.sparse.sampled_addmm(pattern, grad, table.t(), beta=0.0).values().view(n, k)
+    offsets = torch.arange(0, n * k, k, dtype=flat.dtype, device=flat.device)
+    bag_of = torch.arange(n * k, dtype=flat.dtype, device=flat.device).div_(k, rounding_mode="floor")
+    return torch.ops.aten._embedding_bag_per_sample_weights_backward(
+        grad, table, flat, offsets, bag_of, 0, -1
+    ).view(n, k)
 
 
 class _WeightGradGuard(torch.autograd.Function):
@@ -540,17 +581,91 @@ def _tap_table(u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch
     """``(N, 4)`` row indices into the ``(B·H·W, C)`` pixel table and bilinear weights in ``dtype``.
 
     ``u``: ``(B, M, H_d, W_d)``; ``v``: the same or row-shaped ``(B, M, H_d, 1)``. ``N = B·M·H_d·W_d``.
+    The weights are differentiable in ``u`` and ``v`` through one autograd node (:class:`_BilinearTaps`).
     """
     H, W = size
     itype = torch.int32 if B * H * W <= _INT32_ROWS else torch.int64
-    (u0, u1), (wu0, wu1) = _taps(u, W, dtype, itype)
-    (v0, v1), (wv0, wv1) = _taps(v, H, dtype, itype)
-    base = torch.arange(B, device=u.device, dtype=itype).view(B, 1, 1, 1) * (H * W)
-    r0, r1 = v0 * W + base, v1 * W + base  # row-shaped in the separable case
-    # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
-    idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)
-    wts = torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
+    idx, wts = _BilinearTaps.apply(u, v, B, size, dtype, itype)
     return Taps(idx, wts)
+
+
+class _BilinearTaps(torch.autograd.Function):
+    """``(u, v) -> (idx, wts)`` of :func:`_tap_table` as one autograd node.
+
+    Autograd through the ~25 per-pixel ops of the taps records as many nodes, and their backward is as
+    many small ops again; for a small warp (B = 1, C = 64) that was a third of forward+backward
+    (``docs/warp.md``). The backward here is the derivative in closed form: with the tap weights'
+    gradients ``g = (g00, g01, g10, g11)`` (taps ``(dv, du)``), the linear weights ``w0 = (1 - f) m0``,
+    ``w1 = f m1`` along each axis (``f`` the fractional coordinate, ``m`` 1 for a tap inside the image)::
+
+        dL/du = m1 (wv0 g01 + wv1 g11) - m0 (wv0 g00 + wv1 g10)        (per pixel, u's m and f)
+        dL/dv = m1 (wu0 g10 + wu1 g11) - m0 (wu0 g00 + wu1 g01)        (v's m; summed over a row)
+
+    ``floor`` has zero derivative, as in the composed ops. Under ``create_graph`` the backward runs the
+    composed ops instead, so second derivatives are autograd's own.
+    """
+
+    @staticmethod
+    def forward(ctx, u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype, itype):
+        H, W = size
+        (u0, u1), (wu0, wu1), (mu0, mu1) = _axis_taps(u, W, dtype, itype)
+        (v0, v1), (wv0, wv1), (mv0, mv1) = _axis_taps(v, H, dtype, itype)
+        base = torch.arange(B, device=u.device, dtype=itype).view(B, 1, 1, 1) * (H * W)
+        r0, r1 = v0 * W + base, v1 * W + base  # row-shaped in the separable case
+        # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
+        idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)
+        wts = torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
+        ctx.mark_non_differentiable(idx)
+        ctx.args = (B, size, dtype, itype)
+        ctx.save_for_backward(u, v, wu0, wu1, mu0, mu1, wv0, wv1, mv0, mv1)
+        return idx, wts
+
+    @staticmethod
+    def backward(ctx, _grad_idx, grad: Tensor):
+        u, v, wu0, wu1, mu0, mu1, wv0, wv1, mv0, mv1 = ctx.saved_tensors
+        if torch.is_grad_enabled() and not torch.compiler.is_compiling():
+            return (*_composed_grads(ctx, u, v, grad), None, None, None, None)  # create_graph
+        g00, g01, g10, g11 = grad.view(*u.shape, 4).unbind(-1)
+        grad_u = grad_v = None
+        if ctx.needs_input_grad[0]:
+            grad_u = (mu1 * (wv0 * g01 + wv1 * g11) - mu0 * (wv0 * g00 + wv1 * g10)).to(u.dtype)
+        if ctx.needs_input_grad[1]:
+            grad_v = mv1 * (wu0 * g10 + wu1 * g11) - mv0 * (wu0 * g00 + wu1 * g01)
+            if v.shape[-1] == 1 and u.shape[-1] != 1:
+                grad_v = grad_v.sum(-1, keepdim=True)
+            grad_v = grad_v.to(v.dtype)
+        return grad_u, grad_v, None, None, None, None
+
+
+def _axis_taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.dtype):
+    """:func:`_taps` and the inside masks: ``(j0, j1), (w0, w1), (m0, m1)``, masks in ``dtype``."""
+    c0 = torch.floor(coord)
+    frac = (coord - c0).to(dtype)
+    i0 = c0.to(index_dtype)  # in [-1, size]
+    i1 = i0 + 1
+    j0, j1 = i0.clamp(0, size - 1), i1.clamp(0, size - 1)
+    m0, m1 = (i0 == j0).to(dtype), (i1 == j1).to(dtype)
+    return (j0, j1), ((1 - frac) * m0, frac * m1), (m0, m1)
+
+
+def _composed_grads(ctx, u: Tensor, v: Tensor, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
+    """:class:`_BilinearTaps`'s backward under ``create_graph``: autograd through the composed ops."""
+    need = ctx.needs_input_grad[:2]
+    ins = [t for t, n in zip((u, v), need, strict=True) if n]
+    with torch.enable_grad():
+        wts = _composed_weights(u, v, *ctx.args)
+        got = list(torch.autograd.grad(wts, ins, grad, create_graph=True, allow_unused=True))
+    return (got.pop(0) if need[0] else None), (got.pop(0) if need[1] else None)
+
+
+def _composed_weights(
+    u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype, itype: torch.dtype
+) -> Tensor:
+    """The tap weights of :class:`_BilinearTaps` from differentiable ops (its ``create_graph`` backward)."""
+    H, W = size
+    _, (wu0, wu1) = _taps(u, W, dtype, itype)
+    _, (wv0, wv1) = _taps(v, H, dtype, itype)
+    return torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
 
 
 def _gather_rows(

@@ -406,12 +406,11 @@ class TestBevWarp:
         assert torch.equal(out, expect)
 
     @pytest.mark.parametrize("dtype", [f64, torch.float32])
-    @pytest.mark.parametrize("counting", [True, False])  # the CPU's bag offsets; CUDA's (searchsorted)
-    def test_table_gradient_equals_embedding_bags_own(self, dtype, counting, monkeypatch):
+    @pytest.mark.parametrize("int16_rows", [2**15 - 1, 0])  # the sort's 16-bit keys, or the indices'
+    def test_table_gradient_equals_embedding_bags_own(self, dtype, int16_rows, monkeypatch):
         # _gather computes the table's gradient as a gather over the taps sorted by row; it must equal
         # embedding_bag's own backward and a brute-force scatter (repeated rows, unused rows, weight 0).
-        offsets = S_._bag_offsets
-        monkeypatch.setattr(S_, "_bag_offsets", lambda rows, n: offsets(rows, n, counting=counting))
+        monkeypatch.setattr(S_, "_INT16_ROWS", int16_rows)
         gen = torch.Generator().manual_seed(3)
         table = torch.randn(40, 5, dtype=dtype, generator=gen)
         idx = torch.randint(0, 30, (200, 4), generator=gen, dtype=torch.int32)  # rows 30-39 unused
@@ -427,17 +426,86 @@ class TestBevWarp:
         tol = dict(rtol=0, atol=1e-12 if dtype == f64 else 1e-5)
         torch.testing.assert_close(t1.grad, t2.grad, **tol)
         torch.testing.assert_close(t1.grad, brute, **tol)
-        assert torch.equal(w1.grad, w2.grad) and not t1.grad[30:].any()
+        torch.testing.assert_close(w1.grad, w2.grad, **tol)  # MKL's sampled product (C <= 128)
+        assert not t1.grad[30:].any()
 
-    @pytest.mark.parametrize("itype", [torch.int32, torch.int64])
-    def test_bag_offsets_by_counting_and_by_search_agree(self, itype):
-        # Both strategies (counting on the CPU, binary search on CUDA) against a brute-force count,
-        # with empty bags at the start, in the middle and at the end.
+    @pytest.mark.parametrize("k", [4, 3])  # a shift, or a division, for the output row of a tap
+    def test_scatter_plan_is_a_stable_sort_of_the_taps(self, k, monkeypatch):
+        # Against Python's stable sort: the same order for 16-bit keys and for the indices' own dtype,
+        # every bag's taps in tap order, the output row of each tap, the bag starts.
+        gen = torch.Generator().manual_seed(8)
+        idx = torch.randint(0, 50, (300, k), generator=gen, dtype=torch.int32)
+        flat = idx.reshape(-1).tolist()
+        order = sorted(range(len(flat)), key=lambda i: flat[i])
+        starts = [sum(r < b for r in flat) for b in range(60)]
+        for int16_rows in (2**15 - 1, 0):
+            monkeypatch.setattr(S_, "_INT16_ROWS", int16_rows)
+            got = S_._scatter_plan(idx, 60)
+            assert got.order.tolist() == order
+            assert got.bags.tolist() == [i // k for i in order] and got.bags.dtype == idx.dtype
+            assert got.offsets.tolist() == starts and got.offsets.dtype == idx.dtype
+
+    @pytest.mark.parametrize("dtype", [f64, torch.float32])
+    @pytest.mark.parametrize("channels", [5, 200])  # MKL's sampled product; embedding_bag's kernel
+    def test_tap_weight_gradient_is_the_tap_dot_products(self, dtype, channels):
+        gen = torch.Generator().manual_seed(4)
+        table = torch.randn(70, channels, dtype=dtype, generator=gen)
+        idx = torch.randint(0, 70, (150, 4), generator=gen, dtype=torch.int32)
+        wts = torch.rand(150, 4, dtype=dtype, generator=gen)
+        grad = torch.randn(150, channels, dtype=dtype, generator=gen)
+        expect = torch.einsum("nc,nkc->nk", grad, table[idx.long()])
+        with torch.no_grad():
+            got = S_._tap_dots(grad, table, idx, wts)
+        torch.testing.assert_close(got, expect, rtol=0, atol=1e-12 if dtype == f64 else 2e-5)
+
+    @pytest.mark.parametrize("row_shaped", [True, False])  # the separable case's v, or a full one
+    @pytest.mark.parametrize("dtype", [f64, torch.float32])
+    def test_tap_weights_gradient_in_closed_form_equals_autograds(self, row_shaped, dtype):
+        # _BilinearTaps's backward against autograd through the composed ops (_composed_weights), for
+        # coordinates inside, in the zero-padding bands (-1, 0) and (W-1, W), at -1 (not in front) and
+        # at the clamp bounds; the same indices and weights as the composed taps.
+        gen = torch.Generator().manual_seed(6)
+        H, W, B = 5, 7, 2
+        u = torch.rand(B, 3, 4, 6, dtype=f64, generator=gen) * (W + 1) - 1
+        u[0, 0, 0, :3] = torch.tensor([-1.0, W, W - 1.0], dtype=f64)
+        v = torch.rand(B, 3, 4, 1 if row_shaped else 6, dtype=f64, generator=gen) * (H + 1) - 1
+        v[1, 0, 0] = -1.0
+        gw = torch.randn(B * 3 * 4 * 6, 4, dtype=dtype, generator=gen)
+        args = (B, (H, W), dtype, torch.int32)
+        u1, v1 = u.clone().requires_grad_(), v.clone().requires_grad_()
+        idx, wts = S_._BilinearTaps.apply(u1, v1, *args)
+        (wts * gw).sum().backward()
+        u2, v2 = u.clone().requires_grad_(), v.clone().requires_grad_()
+        (S_._composed_weights(u2, v2, *args) * gw).sum().backward()
+        tol = dict(rtol=0, atol=1e-12 if dtype == f64 else 1e-5)
+        torch.testing.assert_close(u1.grad, u2.grad, **tol)
+        torch.testing.assert_close(v1.grad, v2.grad, **tol)
+        assert u1.grad.dtype == v1.grad.dtype == f64 and v1.grad.shape == v.shape
+        torch.testing.assert_close(wts.detach(), S_._composed_weights(u, v, *args), rtol=0, atol=0)
+        ref_u = u.clamp(-1, W).floor().long()
+        assert idx.dtype == torch.int32 and int(idx.min()) >= 0 and int(idx.max()) < B * H * W
+        assert torch.equal(idx.view(*u.shape, 4)[..., 0] % W, ref_u.clamp(0, W - 1).int())
+
+    def test_tap_weights_gradcheck(self):
+        # float64 gradcheck of the node on both coordinates, away from the integers (where floor jumps).
+        gen = torch.Generator().manual_seed(9)
+        off = lambda *shape: 0.1 + 0.8 * torch.rand(*shape, generator=gen, dtype=f64)
+        u = torch.randint(-1, 7, (1, 2, 3, 4), generator=gen) + off(1, 2, 3, 4)
+        v = torch.randint(-1, 5, (1, 2, 3, 1), generator=gen) + off(1, 2, 3, 1)
+        u, v = u.requires_grad_(), v.requires_grad_()
+        fn = lambda a, b: S_._BilinearTaps.apply(a, b, 1, (5, 7), f64, torch.int64)[1]
+        assert torch.autograd.gradcheck(fn, (u, v))
+        assert torch.autograd.gradgradcheck(fn, (u, v))  # create_graph: the composed ops
+
+    @pytest.mark.parametrize("itype", [torch.int16, torch.int32, torch.int64])
+    def test_bag_offsets_against_a_count(self, itype):
+        # The binary search against a brute-force count, with empty bags at the start, in the middle
+        # and at the end; offsets in the asked dtype.
         rows = torch.tensor([1, 1, 2, 2, 2, 5, 5, 6], dtype=itype)
-        expect = torch.tensor([sum(int(r) < k for r in rows) for k in range(9)], dtype=itype)
-        for counting in (True, False):
-            got = S_._bag_offsets(rows, 9, counting=counting)
-            assert got.dtype == itype and torch.equal(got, expect), counting
+        expect = [sum(int(r) < k for r in rows) for k in range(9)]
+        for dtype in (None, torch.int32, torch.int64):
+            got = S_._bag_offsets(rows, 9, dtype=dtype)
+            assert got.dtype == (dtype or itype) and got.tolist() == expect
 
     @pytest.mark.parametrize("channels_last", [False, True])
     def test_second_derivatives_through_the_feature_gradient(self, channels_last):
