@@ -568,8 +568,17 @@ def _coords(
     Clamping keeps the integer conversion in range; pixels not in front go to -1, where both taps are
     outside. X and Y are finite (checked homographies), so no NaN can arise.
     """
+    return _coords_at(X, Y, w, size, _min_depth(grad_dtype, min_depth))
+
+
+def _min_depth(grad_dtype: torch.dtype, min_depth: float = 0.0) -> float:
+    """Depths at or below this count as not in front: ``min_depth`` or the dtype's floor."""
+    return max(float(min_depth), _depth_floor(grad_dtype))
+
+
+def _coords_at(X: Tensor, Y: Tensor, w: Tensor, size: tuple[int, int], thr: float) -> tuple[Tensor, Tensor]:
+    """:func:`_coords` with the depth threshold ``thr`` given."""
     H, W = size
-    thr = max(float(min_depth), _depth_floor(grad_dtype))
     front = w > thr
     w_safe = torch.where(front, w, 1.0)
     u = torch.where(front, X / w_safe, -1.0).clamp(-1, W)
@@ -581,60 +590,96 @@ def _tap_table(u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch
     """``(N, 4)`` row indices into the ``(B·H·W, C)`` pixel table and bilinear weights in ``dtype``.
 
     ``u``: ``(B, M, H_d, W_d)``; ``v``: the same or row-shaped ``(B, M, H_d, 1)``. ``N = B·M·H_d·W_d``.
-    The weights are differentiable in ``u`` and ``v`` through one autograd node (:class:`_BilinearTaps`).
+    No autograd (fixed taps, :class:`sdca_geom.BEVWarpPlan`); :class:`_ProjectedTaps` is the
+    differentiable path, with the same values.
     """
     H, W = size
-    itype = torch.int32 if B * H * W <= _INT32_ROWS else torch.int64
-    idx, wts = _BilinearTaps.apply(u, v, B, size, dtype, itype)
+    with torch.no_grad():
+        idx, wts, _ = _tap_parts(u, v, B, size, dtype, _index_dtype(B, H, W))
     return Taps(idx, wts)
 
 
-class _BilinearTaps(torch.autograd.Function):
-    """``(u, v) -> (idx, wts)`` of :func:`_tap_table` as one autograd node.
+def _index_dtype(B: int, H: int, W: int) -> torch.dtype:
+    return torch.int32 if B * H * W <= _INT32_ROWS else torch.int64
 
-    Autograd through the ~25 per-pixel ops of the taps records as many nodes, and their backward is as
-    many small ops again; for a small warp (B = 1, C = 64) that was a third of forward+backward
-    (``docs/warp.md``). The backward here is the derivative in closed form: with the tap weights'
-    gradients ``g = (g00, g01, g10, g11)`` (taps ``(dv, du)``), the linear weights ``w0 = (1 - f) m0``,
-    ``w1 = f m1`` along each axis (``f`` the fractional coordinate, ``m`` 1 for a tap inside the image)::
 
-        dL/du = m1 (wv0 g01 + wv1 g11) - m0 (wv0 g00 + wv1 g10)        (per pixel, u's m and f)
+def _tap_parts(u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype, itype: torch.dtype):
+    """The taps of ``(u, v)``: ``idx (N, 4)``, ``wts (N, 4)`` and the parts the weights' derivative needs,
+    ``(wu0, wu1, mu0, mu1, wv0, wv1, mv0, mv1)`` (the linear weights and inside masks of each axis)."""
+    H, W = size
+    (u0, u1), (wu0, wu1), (mu0, mu1) = _axis_taps(u, W, dtype, itype)
+    (v0, v1), (wv0, wv1), (mv0, mv1) = _axis_taps(v, H, dtype, itype)
+    base = torch.arange(B, device=u.device, dtype=itype).view(B, 1, 1, 1) * (H * W)
+    r0, r1 = v0 * W + base, v1 * W + base  # row-shaped in the separable case
+    # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
+    idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)
+    wts = torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
+    return idx, wts, (wu0, wu1, mu0, mu1, wv0, wv1, mv0, mv1)
+
+
+def _projected_taps(
+    X: Tensor, Y: Tensor, w: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype, thr: float
+) -> Taps:
+    """The taps of the projection ``(X, Y, w)`` (:func:`_coords` then :func:`_tap_table`), differentiable
+    in ``X``, ``Y`` and ``w`` through one autograd node (:class:`_ProjectedTaps`)."""
+    H, W = size
+    idx, wts = _ProjectedTaps.apply(X, Y, w, B, size, dtype, _index_dtype(B, H, W), thr)
+    return Taps(idx, wts)
+
+
+class _ProjectedTaps(torch.autograd.Function):
+    """``(X, Y, w) -> (idx, wts)``: :func:`_coords` and the taps of :func:`_tap_table` as one autograd node.
+
+    Autograd through the ~30 per-pixel ops of the coordinates and taps records as many nodes, and their
+    backward is as many small ops again; for a small warp (B = 1, C = 64) that was a third of
+    forward+backward (``docs/warp.md``). The backward here is the derivative in closed form. With the
+    tap weights' gradients ``g = (g00, g01, g10, g11)`` (taps ``(dv, du)``) and, along each axis, the
+    linear weights ``w0 = (1 - f) m0``, ``w1 = f m1`` (``f`` the fractional coordinate, ``m`` 1 for a
+    tap inside the image; ``floor`` has zero derivative)::
+
+        dL/du = m1 (wv0 g01 + wv1 g11) - m0 (wv0 g00 + wv1 g10)        (u's m; per pixel)
         dL/dv = m1 (wu0 g10 + wu1 g11) - m0 (wu0 g00 + wu1 g01)        (v's m; summed over a row)
 
-    ``floor`` has zero derivative, as in the composed ops. Under ``create_graph`` the backward runs the
-    composed ops instead, so second derivatives are autograd's own.
+    and through ``u = X / w``, ``v = Y / w`` where the point is in front and not clamped (``k`` = 1/w
+    there, else 0): ``dL/dX = k dL/du``, ``dL/dY = k dL/dv``, ``dL/dw = -(k u dL/du + k v dL/dv)``, each
+    summed to its input's (row) shape. Values are those of the composed ops bit for bit; under
+    ``create_graph`` the backward runs the composed ops, so second derivatives are autograd's own.
     """
 
     @staticmethod
-    def forward(ctx, u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype, itype):
+    def forward(ctx, X, Y, w, B: int, size: tuple[int, int], dtype: torch.dtype, itype, thr: float):
         H, W = size
-        (u0, u1), (wu0, wu1), (mu0, mu1) = _axis_taps(u, W, dtype, itype)
-        (v0, v1), (wv0, wv1), (mv0, mv1) = _axis_taps(v, H, dtype, itype)
-        base = torch.arange(B, device=u.device, dtype=itype).view(B, 1, 1, 1) * (H * W)
-        r0, r1 = v0 * W + base, v1 * W + base  # row-shaped in the separable case
-        # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
-        idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)
-        wts = torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
+        front = w > thr
+        w_safe = torch.where(front, w, 1.0)
+        ur, vr = X / w_safe, Y / w_safe
+        u = torch.where(front, ur, -1.0).clamp(-1, W)  # as _coords
+        v = torch.where(front, vr, -1.0).clamp(-1, H)
+        idx, wts, parts = _tap_parts(u, v, B, size, dtype, itype)
+        inv = torch.where(front, 1.0 / w_safe, 0.0)
+        ku = inv * ((ur >= -1) & (ur <= W))  # torch.clamp passes the gradient at its bounds
+        kv = inv * ((vr >= -1) & (vr <= H))
         ctx.mark_non_differentiable(idx)
-        ctx.args = (B, size, dtype, itype)
-        ctx.save_for_backward(u, v, wu0, wu1, mu0, mu1, wv0, wv1, mv0, mv1)
+        ctx.args = (B, size, dtype, itype, thr)
+        ctx.shape = u.shape
+        ctx.save_for_backward(X, Y, w, ur, vr, ku, kv, *parts)
         return idx, wts
 
     @staticmethod
     def backward(ctx, _grad_idx, grad: Tensor):
-        u, v, wu0, wu1, mu0, mu1, wv0, wv1, mv0, mv1 = ctx.saved_tensors
+        X, Y, w, ur, vr, ku, kv, wu0, wu1, mu0, mu1, wv0, wv1, mv0, mv1 = ctx.saved_tensors
         if torch.is_grad_enabled() and not torch.compiler.is_compiling():
-            return (*_composed_grads(ctx, u, v, grad), None, None, None, None)  # create_graph
-        g00, g01, g10, g11 = grad.view(*u.shape, 4).unbind(-1)
-        grad_u = grad_v = None
-        if ctx.needs_input_grad[0]:
-            grad_u = (mu1 * (wv0 * g01 + wv1 * g11) - mu0 * (wv0 * g00 + wv1 * g10)).to(u.dtype)
-        if ctx.needs_input_grad[1]:
-            grad_v = mv1 * (wu0 * g10 + wu1 * g11) - mv0 * (wu0 * g00 + wu1 * g01)
-            if v.shape[-1] == 1 and u.shape[-1] != 1:
-                grad_v = grad_v.sum(-1, keepdim=True)
-            grad_v = grad_v.to(v.dtype)
-        return grad_u, grad_v, None, None, None, None
+            return (*_composed_grads(ctx, X, Y, w, grad), None, None, None, None, None)  # create_graph
+        g00, g01, g10, g11 = grad.view(*ctx.shape, 4).unbind(-1)
+        du = (mu1 * (wv0 * g01 + wv1 * g11) - mu0 * (wv0 * g00 + wv1 * g10)).to(X.dtype) * ku
+        dv = mv1 * (wu0 * g10 + wu1 * g11) - mv0 * (wu0 * g00 + wu1 * g01)
+        if vr.shape[-1] == 1 and du.shape[-1] != 1:  # v constant along a row: sum there first
+            dv = dv.sum(-1, keepdim=True)
+        dv = dv.to(X.dtype) * kv
+        need = ctx.needs_input_grad
+        gX = du.sum_to_size(X.shape) if need[0] else None
+        gY = dv.sum_to_size(Y.shape) if need[1] else None
+        gw = -((du * ur).sum_to_size(w.shape) + (dv * vr).sum_to_size(w.shape)) if need[2] else None
+        return gX, gY, gw, None, None, None, None, None
 
 
 def _axis_taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.dtype):
@@ -648,20 +693,23 @@ def _axis_taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.
     return (j0, j1), ((1 - frac) * m0, frac * m1), (m0, m1)
 
 
-def _composed_grads(ctx, u: Tensor, v: Tensor, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
-    """:class:`_BilinearTaps`'s backward under ``create_graph``: autograd through the composed ops."""
-    need = ctx.needs_input_grad[:2]
-    ins = [t for t, n in zip((u, v), need, strict=True) if n]
+def _composed_grads(ctx, X: Tensor, Y: Tensor, w: Tensor, grad: Tensor) -> list[Tensor | None]:
+    """:class:`_ProjectedTaps`'s backward under ``create_graph``: autograd through the composed ops."""
+    B, size, dtype, itype, thr = ctx.args
+    need = ctx.needs_input_grad[:3]
+    ins = [t for t, n in zip((X, Y, w), need, strict=True) if n]
     with torch.enable_grad():
-        wts = _composed_weights(u, v, *ctx.args)
-        got = list(torch.autograd.grad(wts, ins, grad, create_graph=True, allow_unused=True))
-    return (got.pop(0) if need[0] else None), (got.pop(0) if need[1] else None)
+        u, v = _coords_at(X, Y, w, size, thr)
+        got = list(
+            torch.autograd.grad(_composed_weights(u, v, B, size, dtype, itype), ins, grad, create_graph=True)
+        )
+    return [got.pop(0) if n else None for n in need]
 
 
 def _composed_weights(
     u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype, itype: torch.dtype
 ) -> Tensor:
-    """The tap weights of :class:`_BilinearTaps` from differentiable ops (its ``create_graph`` backward)."""
+    """The tap weights of :func:`_tap_parts` from differentiable ops (the ``create_graph`` backward)."""
     H, W = size
     _, (wu0, wu1) = _taps(u, W, dtype, itype)
     _, (wv0, wv1) = _taps(v, H, dtype, itype)
@@ -747,8 +795,7 @@ def _sample(
     with ``out`` (checked by the caller), ``out`` filled (:func:`_gather_into`).
     """
     B, _, H, W = features.shape
-    u, v = _coords(X, Y, w, (H, W), grad_dtype, min_depth)
-    taps = _tap_table(u, v, B, (H, W), features.dtype)
+    taps = _projected_taps(X, Y, w, B, (H, W), features.dtype, _min_depth(grad_dtype, min_depth))
     if out is not None:
         return _gather_into(features, taps, False, out)
     return _gather_rows(features, taps.idx, taps.wts, tuple(X.shape[2:]))

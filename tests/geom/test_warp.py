@@ -458,44 +458,56 @@ class TestBevWarp:
             got = S_._tap_dots(grad, table, idx, wts)
         torch.testing.assert_close(got, expect, rtol=0, atol=1e-12 if dtype == f64 else 2e-5)
 
-    @pytest.mark.parametrize("row_shaped", [True, False])  # the separable case's v, or a full one
-    @pytest.mark.parametrize("dtype", [f64, torch.float32])
-    def test_tap_weights_gradient_in_closed_form_equals_autograds(self, row_shaped, dtype):
-        # _BilinearTaps's backward against autograd through the composed ops (_composed_weights), for
-        # coordinates inside, in the zero-padding bands (-1, 0) and (W-1, W), at -1 (not in front) and
-        # at the clamp bounds; the same indices and weights as the composed taps.
-        gen = torch.Generator().manual_seed(6)
-        H, W, B = 5, 7, 2
-        u = torch.rand(B, 3, 4, 6, dtype=f64, generator=gen) * (W + 1) - 1
-        u[0, 0, 0, :3] = torch.tensor([-1.0, W, W - 1.0], dtype=f64)
-        v = torch.rand(B, 3, 4, 1 if row_shaped else 6, dtype=f64, generator=gen) * (H + 1) - 1
-        v[1, 0, 0] = -1.0
-        gw = torch.randn(B * 3 * 4 * 6, 4, dtype=dtype, generator=gen)
-        args = (B, (H, W), dtype, torch.int32)
-        u1, v1 = u.clone().requires_grad_(), v.clone().requires_grad_()
-        idx, wts = S_._BilinearTaps.apply(u1, v1, *args)
-        (wts * gw).sum().backward()
-        u2, v2 = u.clone().requires_grad_(), v.clone().requires_grad_()
-        (S_._composed_weights(u2, v2, *args) * gw).sum().backward()
-        tol = dict(rtol=0, atol=1e-12 if dtype == f64 else 1e-5)
-        torch.testing.assert_close(u1.grad, u2.grad, **tol)
-        torch.testing.assert_close(v1.grad, v2.grad, **tol)
-        assert u1.grad.dtype == v1.grad.dtype == f64 and v1.grad.shape == v.shape
-        torch.testing.assert_close(wts.detach(), S_._composed_weights(u, v, *args), rtol=0, atol=0)
-        ref_u = u.clamp(-1, W).floor().long()
-        assert idx.dtype == torch.int32 and int(idx.min()) >= 0 and int(idx.max()) < B * H * W
-        assert torch.equal(idx.view(*u.shape, 4)[..., 0] % W, ref_u.clamp(0, W - 1).int())
+    @staticmethod
+    def _projection(row_shaped: bool, seed: int):
+        # X, Y, w over 2 x 3 x 4 x 6 pixels of a 5 x 7 image: points inside, in the zero-padding bands,
+        # past the clamp bounds, rows not in front (w <= 0, w at the threshold), X at u = -1 and u = W.
+        gen = torch.Generator().manual_seed(seed)
+        H, W = 5, 7
+        shape = (2, 3, 4, 1 if row_shaped else 6)
+        w = torch.rand(*shape, dtype=f64, generator=gen) * 2 + 0.5
+        w[0, 1, 2], w[1, 2, 0] = -0.3, 0.0
+        X = (torch.rand(2, 3, 4, 6, dtype=f64, generator=gen) * (W + 3) - 2) * w
+        Y = (torch.rand(*shape, dtype=f64, generator=gen) * (H + 3) - 2) * w
+        X[0, 0, 0, :2] = torch.tensor([-1.0, float(W)], dtype=f64) * w[0, 0, 0, 0]
+        return X, Y, w, (H, W)
 
-    def test_tap_weights_gradcheck(self):
-        # float64 gradcheck of the node on both coordinates, away from the integers (where floor jumps).
-        gen = torch.Generator().manual_seed(9)
+    @pytest.mark.parametrize("row_shaped", [True, False])  # the separable case's Y, w, or full ones
+    @pytest.mark.parametrize("dtype", [f64, torch.float32])
+    def test_projected_taps_gradient_in_closed_form_equals_autograds(self, row_shaped, dtype):
+        # _ProjectedTaps's backward against autograd through the composed ops (_coords_at, then
+        # _composed_weights), and the same indices and weights as _coords + _tap_table.
+        X, Y, w, size = self._projection(row_shaped, 6)
+        thr = 1e-9
+        gen = torch.Generator().manual_seed(7)
+        gw = torch.randn(X.numel(), 4, dtype=dtype, generator=gen)
+        leaves1 = [t.clone().requires_grad_() for t in (X, Y, w)]
+        idx, wts = S_._ProjectedTaps.apply(*leaves1, 2, size, dtype, torch.int32, thr)
+        (wts * gw).sum().backward()
+        leaves2 = [t.clone().requires_grad_() for t in (X, Y, w)]
+        u, v = S_._coords_at(*leaves2, size, thr)
+        (S_._composed_weights(u, v, 2, size, dtype, torch.int32) * gw).sum().backward()
+        tol = dict(rtol=0, atol=1e-11 if dtype == f64 else 1e-5)
+        for a, b in zip(leaves1, leaves2, strict=True):
+            assert a.grad.dtype == f64 and a.grad.shape == a.shape
+            torch.testing.assert_close(a.grad, b.grad, **tol)
+        taps = S_._tap_table(*S_._coords_at(X, Y, w, size, thr), 2, size, dtype)
+        assert torch.equal(idx, taps.idx) and torch.equal(wts.detach(), taps.wts)
+        assert int(idx.min()) >= 0 and int(idx.max()) < 2 * 5 * 7
+
+    def test_projected_taps_gradcheck(self):
+        # float64 gradcheck and gradgradcheck (create_graph: the composed ops) on X, Y and w, with the
+        # points moved off the integer lines and the clamp bounds, where floor and clamp jump.
+        gen = torch.Generator().manual_seed(12)
+        size = (5, 7)
         off = lambda *shape: 0.1 + 0.8 * torch.rand(*shape, generator=gen, dtype=f64)
-        u = torch.randint(-1, 7, (1, 2, 3, 4), generator=gen) + off(1, 2, 3, 4)
-        v = torch.randint(-1, 5, (1, 2, 3, 1), generator=gen) + off(1, 2, 3, 1)
-        u, v = u.requires_grad_(), v.requires_grad_()
-        fn = lambda a, b: S_._BilinearTaps.apply(a, b, 1, (5, 7), f64, torch.int64)[1]
-        assert torch.autograd.gradcheck(fn, (u, v))
-        assert torch.autograd.gradgradcheck(fn, (u, v))  # create_graph: the composed ops
+        w = torch.rand(2, 3, 4, 1, generator=gen, dtype=f64) + 0.5  # in front, away from the threshold
+        X = (torch.randint(-1, 7, (2, 3, 4, 6), generator=gen) + off(2, 3, 4, 6)) * w
+        Y = (torch.randint(-1, 5, (2, 3, 4, 1), generator=gen) + off(2, 3, 4, 1)) * w
+        fn = lambda a, b, c: S_._ProjectedTaps.apply(a, b, c, 2, size, f64, torch.int64, 1e-9)[1]
+        ins = tuple(t.clone().requires_grad_() for t in (X, Y, w))
+        assert torch.autograd.gradcheck(fn, ins)
+        assert torch.autograd.gradgradcheck(fn, ins)
 
     @pytest.mark.parametrize("itype", [torch.int16, torch.int32, torch.int64])
     def test_bag_offsets_against_a_count(self, itype):
