@@ -231,8 +231,23 @@ def measure(quick: bool, workloads: list[str], progress: Callable[[str], None] =
     return res
 
 
-def profile_forward(seconds: float = 20.0) -> dict:
-    """``perf record`` of BEV-Net-workload forwards (in a child): the hottest symbols and the ISA of ATen's.
+#: What ``--profile`` records: the BEV-Net workload's forward, and the small case's forward+backward with
+#: the pose's gradient (its backward's kernels: the sorted gather, MKL's sampled product, the taps).
+PROFILES = {
+    "bevnet forward": (
+        "p = core.make_problem(*core.WORKLOADS['bevnet'])\n"
+        "run = lambda: core.ours(p, p['feats'], p['cam'].height, p['cam'].pitch)\n"
+        "torch.set_grad_enabled(False)\n"
+    ),
+    "small forward+backward": (
+        "p = core.make_problem(*core.WORKLOADS['small'])\nrun = core.methods(p)[core.OURS]['fb']\n"
+    ),
+}
+
+
+def profile_forward(seconds: float = 20.0, what: str = "bevnet forward") -> dict:
+    """``perf record`` of repeated calls (in a child, :data:`PROFILES`): the hottest symbols and the ISA
+    of ATen's and MKL's kernels.
 
     ATen compiles its CPU kernels once per capability, in namespaces ``at::native::AVX512``,
     ``AVX2`` and ``DEFAULT``: the samples in each tell which variant ran. FBGEMM's embedding kernels
@@ -245,10 +260,9 @@ def profile_forward(seconds: float = 20.0) -> dict:
     code = (
         "import time, torch, sdca_geom as g\n"
         "from sdca_models.app.commands import bench as core\n"
-        "p = core.make_problem(*core.WORKLOADS['bevnet'])\n"
+        f"{PROFILES[what]}"
         "t = time.time()\n"
-        "with torch.no_grad():\n"
-        f"    while time.time() - t < {seconds}: core.ours(p, p['feats'], p['cam'].height, p['cam'].pitch)\n"
+        f"while time.time() - t < {seconds}: run()\n"
     )
     with tempfile.TemporaryDirectory() as tmp:
         data = os.path.join(tmp, "perf.data")
@@ -436,24 +450,24 @@ def section(mi: dict, results: dict, command: str, prof: dict | None, quick: boo
         "Error: max abs difference from `grid_sample` of the float64 features on the float64 grid, on "
         "unit-variance features (Kornia's warp has no depth test, hence its error behind the camera)."
     )
-    if prof:
+    for what, one in (prof or {}).items():
         lines += [
             "",
-            "Profile of BEV-Net-workload forwards (`perf record`, glibc default; shares of the "
-            "samples in libtorch_cpu and in run-time generated code):",
+            f"Profile of repeated calls, {what} (`perf record`, glibc default; shares of the samples in "
+            "libtorch_cpu and in run-time generated code):",
         ]
-        if "error" in prof:
-            lines.append(f"not taken: {prof['error']}.")
+        if "error" in one:
+            lines.append(f"not taken: {one['error']}.")
         else:
-            isa = ", ".join(f"{k} {v:.1f} %" for k, v in prof["aten_isa_percent"].items())
-            mkl = ", ".join(f"{k} {v:.1f} %" for k, v in prof.get("mkl_isa_percent", {}).items())
+            isa = ", ".join(f"{k} {v:.1f} %" for k, v in one["aten_isa_percent"].items())
+            mkl = ", ".join(f"{k} {v:.1f} %" for k, v in one.get("mkl_isa_percent", {}).items())
             lines += [
-                f"samples in ATen kernels by ISA: {isa}; in MKL kernels (the gather's sparse product, ISA "
-                f"capped by `MKL_ENABLE_INSTRUCTIONS`): {mkl}; in run-time generated code (FBGEMM's "
+                f"samples in ATen kernels by ISA: {isa}; in MKL kernels (sparse products, ISA capped by "
+                f"`MKL_ENABLE_INSTRUCTIONS`): {mkl}; in run-time generated code (FBGEMM's "
                 f"`embedding_bag` kernels, ISA capped by `FBGEMM_ENABLE_INSTRUCTIONS`): "
-                f"{prof['jit_percent']:.1f} %. Hottest:",
+                f"{one['jit_percent']:.1f} %. Hottest:",
                 "",
-                *[f"    {t}" for t in prof["top"]],
+                *[f"    {t}" for t in one["top"]],
             ]
     return "\n".join(lines)
 
@@ -541,7 +555,7 @@ def main(args, command: str) -> int:
     prof = None
     if args.profile:
         with _env({**env_extra, allocator.ENV: "system"}):
-            prof = profile_forward()
+            prof = {what: profile_forward(15.0, what) for what in PROFILES}
     text = section(mi, results, command, prof, args.quick)
     print(text)
     if args.no_write or (args.quick and not args.write):

@@ -3,11 +3,13 @@ r"""The sampling core of the BEV warp (unchecked): coordinates -> 4 bilinear tap
 Every output value is a weighted sum of 4 rows of a ``(B·H·W, C)`` table of pixel rows,
 :func:`torch.nn.functional.embedding_bag` with per-tap bilinear weights, which reads each tap's ``C``
 contiguous values and writes every output value once. NCHW features reach the table through a tiled
-transpose (:func:`_transpose_rows`); channels-last features are the table. The gradients are exact:
-for the table a gather over the taps sorted by table row (:class:`_GatherGrad`), for the tap weights (and
-through them the coordinates and the pose) ``embedding_bag``'s own. Callers (:mod:`sdca_geom.warp`)
-check their inputs first. :func:`_gather_into` writes the same gather into a caller's tensor (``out=``),
-a few MiB at a time. Design: ``docs/warp.md``; measurements: ``benchmarks/README.md``.
+transpose (:func:`_transpose_rows`); channels-last features are the table. The coordinates and taps
+are one autograd node with a closed-form backward (:class:`_ProjectedTaps`). The gradients are exact:
+for the table a gather over the taps sorted by table row (:class:`_GatherGrad`), for the tap weights
+(and through them the coordinates and the pose) the taps' dot products with the output gradient
+(:func:`_tap_dots`). Callers (:mod:`sdca_geom.warp`) check their inputs first. :func:`_gather_into`
+writes the same gather into a caller's tensor (``out=``), a few MiB at a time. Design:
+``docs/warp.md``; measurements: ``benchmarks/README.md``.
 """
 
 from __future__ import annotations
@@ -336,7 +338,7 @@ class _GatherGrad(torch.autograd.Function):
         return grad, grad_table, None, grad_wts, None
 
 
-#: Tables of at most this many channels get the tap weights' gradient from MKL's sampled product
+#: Tables of at most this many channels get the tap weights' gradient from ATen's sampled product
 #: (:func:`_tap_dots`): B 1, C 64: 1.0-1.3 against 2.6-2.9 ms for embedding_bag's kernel; B 8, C 512
 #: (the BEV-Net workload): 52-65 against 44-55 ms.
 _SAMPLED_MAX_CHANNELS = 128
@@ -347,17 +349,18 @@ def _tap_dots(grad: Tensor, table: Tensor, idx: Tensor, wts: Tensor) -> Tensor:
 
     ``embedding_bag``'s own kernel (``_embedding_bag_per_sample_weights_backward``, what its autograd
     calls) makes one BLAS dot call per tap, whose fixed cost dominates at few channels. There the same
-    dots are the sampled product ``(grad @ table^T)`` at the taps' positions (a CSR pattern of the taps,
-    built without copies), one parallel kernel. Under ``create_graph`` or :func:`torch.compile`, on
-    accelerators, for reduced precision and for wide tables, ``embedding_bag``'s kernel (PyTorch does
-    not differentiate it, so a second derivative through it raises, as documented).
+    dots are the sampled product ``(grad @ table^T)`` at the taps' positions
+    (:func:`torch.sparse.sampled_addmm` on a CSR pattern of the taps, built without copies: ATen's own
+    loop over the rows, shared between torch's threads). Under ``create_graph`` or
+    :func:`torch.compile`, on accelerators, for reduced precision and for wide tables,
+    ``embedding_bag``'s kernel (PyTorch does not differentiate it, so a second derivative through it
+    raises, as documented).
     """
     n, k = idx.shape
     flat = idx.reshape(-1)
     if (
         not torch.is_grad_enabled()
         and not torch.compiler.is_compiling()
-        and _MKL
         and table.device.type == "cpu"
         and table.dtype in (torch.float32, torch.float64)
         and grad.dtype == table.dtype

@@ -426,7 +426,7 @@ class TestBevWarp:
         tol = dict(rtol=0, atol=1e-12 if dtype == f64 else 1e-5)
         torch.testing.assert_close(t1.grad, t2.grad, **tol)
         torch.testing.assert_close(t1.grad, brute, **tol)
-        torch.testing.assert_close(w1.grad, w2.grad, **tol)  # MKL's sampled product (C <= 128)
+        torch.testing.assert_close(w1.grad, w2.grad, **tol)  # ATen's sampled product (C <= 128)
         assert not t1.grad[30:].any()
 
     @pytest.mark.parametrize("k", [4, 3])  # a shift, or a division, for the output row of a tap
@@ -446,7 +446,7 @@ class TestBevWarp:
             assert got.offsets.tolist() == starts and got.offsets.dtype == idx.dtype
 
     @pytest.mark.parametrize("dtype", [f64, torch.float32])
-    @pytest.mark.parametrize("channels", [5, 200])  # MKL's sampled product; embedding_bag's kernel
+    @pytest.mark.parametrize("channels", [5, 200])  # the sampled product; embedding_bag's kernel
     def test_tap_weight_gradient_is_the_tap_dot_products(self, dtype, channels):
         gen = torch.Generator().manual_seed(4)
         table = torch.randn(70, channels, dtype=dtype, generator=gen)
