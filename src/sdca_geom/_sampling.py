@@ -626,6 +626,9 @@ def _projected_taps(
     """The taps of the projection ``(X, Y, w)`` (:func:`_coords` then :func:`_tap_table`), differentiable
     in ``X``, ``Y`` and ``w`` through one autograd node (:class:`_ProjectedTaps`)."""
     H, W = size
+    if not (torch.is_grad_enabled() and (X.requires_grad or Y.requires_grad or w.requires_grad)):
+        # Nothing to differentiate: the same values without what the node keeps for its backward.
+        return _tap_table(*_coords_at(X, Y, w, size, thr), B, size, dtype)
     idx, wts = _ProjectedTaps.apply(X, Y, w, B, size, dtype, _index_dtype(B, H, W), thr)
     return Taps(idx, wts)
 
