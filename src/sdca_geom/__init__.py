@@ -45,6 +45,7 @@ from .warp import (
     bev_warp,
     bev_warp_plan,
     image_warp,
+    release_workspaces,
     warp_homography,
 )
 
@@ -98,6 +99,7 @@ __all__ = [
     "pairwise_distance_sd",
     "predict_heads",
     "probability_closer",
+    "release_workspaces",
     "render_bev_map",
     "render_heatmap",
     "risk_map",

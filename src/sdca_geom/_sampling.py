@@ -208,8 +208,58 @@ def _workspace(shape: tuple[int, ...], like: Tensor) -> Tensor | None:
 
 
 def _release_workspaces() -> None:
-    """Drop this thread's kept table (:func:`_workspace`)."""
+    """Drop this thread's kept table (:func:`_workspace`) and kept outputs (:func:`_kept_output`)."""
     _workspaces.table = None
+    _workspaces.outputs = {}
+
+
+#: At most this many outputs (of different shapes) are kept per thread for reuse (:func:`_kept_output`).
+_KEPT_OUTPUTS = 4
+
+
+def _unshared(t: Tensor) -> bool:
+    """Whether no tensor but ``t`` holds its storage (its use count is 2 here: ``t`` and the temporary
+    storage object)."""
+    return torch._C._storage_Use_Count(t.untyped_storage()._cdata) <= 2
+
+
+def _kept_output(n: int, c: int, like: Tensor) -> Tensor | None:
+    """A kept ``(n, c)`` output of ``like``'s dtype and device that nothing else holds any more, or None.
+
+    Only outputs that were fresh mappings are kept (:func:`_forward_sum`): with glibc's default
+    ``malloc`` every output of at least :data:`_HUGE_MIN_BYTES` is a fresh ``mmap`` whose pages fault in
+    on first touch, and on a virtual machine that hands freed memory back to its host (free page
+    reporting) even huge pages fault in slowly when the calls are a second or more apart
+    (``benchmarks/bench_warp_spaced.py``). A kept tensor is handed out again only when no tensor
+    shares its storage (the caller dropped the previous result, autograd saved nothing of it): a result
+    still in use is never overwritten. Under the ``sdca`` commands' retained heap the outputs come
+    from resident heap blocks, are not fresh mappings, and nothing is kept.
+    """
+    kept = getattr(_workspaces, "outputs", None)
+    if not kept:
+        return None
+    key = (n, c, like.dtype, like.device)
+    t = kept.get(key)
+    if t is None or not _unshared(t):
+        return None
+    kept[key] = kept.pop(key)  # the most recently used last
+    return t.view(t.shape)  # a view: the caller's tensor is not the kept one, so its use is counted
+
+
+def _keep_output(t: Tensor) -> None:
+    """Keep ``t`` for :func:`_kept_output` (the newest of its shape; at most :data:`_KEPT_OUTPUTS`).
+
+    Callers hand out views of ``t``, never ``t`` itself: the use count of its storage then tells
+    whether anything still holds a result.
+    """
+    kept = getattr(_workspaces, "outputs", None)
+    if kept is None:
+        kept = _workspaces.outputs = {}
+    key = (*t.shape, t.dtype, t.device)
+    kept.pop(key, None)
+    kept[key] = t
+    while len(kept) > _KEPT_OUTPUTS:
+        kept.pop(next(iter(kept)))
 
 
 class _PixelRows(torch.autograd.Function):
@@ -483,7 +533,9 @@ def _fresh_rows(n: int, c: int, like: Tensor) -> Tensor | None:
     resident = _mincore()
     if resident is None:
         return None
-    out = torch.empty(n, c, dtype=like.dtype, device=like.device)
+    # An ordinary tensor even in inference mode: it is kept and written into by later calls.
+    with torch.inference_mode(False):
+        out = torch.empty(n, c, dtype=like.dtype, device=like.device)
     start, end = _whole_pages(out)
     if end <= start or resident(start) is not False:
         return None
@@ -538,11 +590,19 @@ def _bag_sum(idx: Tensor, table: Tensor, wts: Tensor, out: Tensor) -> Tensor:
 
 
 def _forward_sum(idx: Tensor, table: Tensor, wts: Tensor) -> Tensor:
-    """The gather's value (no autograd). A large output that would be a fresh mapping (:func:`_fresh_rows`)
-    is written in place by :func:`_bag_sum` onto huge pages; everything else is ``embedding_bag``'s (its
-    output from the heap: nothing to save). The two kernels may round the last bit differently."""
+    """The gather's value (no autograd). A large output that would be a fresh mapping is written in
+    place by :func:`_bag_sum`: into a kept output that nothing holds any more (:func:`_kept_output`),
+    else into a fresh one advised onto huge pages (:func:`_fresh_rows`), which is then kept; everything
+    else is ``embedding_bag``'s (its output from the heap: nothing to save). The two kernels may round
+    the last bit differently."""
     if _direct_ok(table) and wts.dtype == table.dtype:
-        out = _fresh_rows(idx.shape[0], table.shape[1], table)
+        n, c = idx.shape[0], table.shape[1]
+        out = _kept_output(n, c, table) if n * c * table.element_size() >= _HUGE_MIN_BYTES else None
+        if out is None:
+            out = _fresh_rows(n, c, table)
+            if out is not None:
+                _keep_output(out)
+                out = out.view(out.shape)  # hand out a view (see _kept_output)
         if out is not None:
             return _bag_sum(idx, table, wts, out)
     return F.embedding_bag(idx, table, mode="sum", per_sample_weights=wts)

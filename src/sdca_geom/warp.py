@@ -61,6 +61,7 @@ from ._sampling import (
     _gather_into,
     _gather_rows,
     _project,
+    _release_workspaces,
     _sample,
     _tap_table,
 )
@@ -76,6 +77,7 @@ __all__ = [
     "bev_warp",
     "bev_warp_plan",
     "image_warp",
+    "release_workspaces",
     "warp_homography",
 ]
 
@@ -85,6 +87,18 @@ HEAD_PLANE_HEIGHTS: tuple[float, ...] = tuple(round(1.1 + 0.1 * i, 1) for i in r
 #: Smallest camera height (metres) the warp uses: predicted heights below it are clamped to it (the BEV
 #: scale is proportional to the height, so ``h = 0`` would collapse the BEV map onto one image point).
 HEIGHT_MIN = 1e-3
+
+
+def release_workspaces() -> None:
+    """Free the memory the warp keeps for reuse on the calling thread.
+
+    Two kinds of CPU tensors are kept between calls (``docs/warp.md``): the ``(B·H·W, C)`` pixel-row
+    table of NCHW features of at least 1 MiB (one per thread), and outputs of at least 32 MiB that were
+    fresh mappings (glibc's default ``malloc``; at most 4 shapes per thread). Each is handed out again
+    only when nothing else holds it, so a result in use is never overwritten; this drops them, e.g.
+    before a long phase that warps no more.
+    """
+    _release_workspaces()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ Kornia's ``warp_perspective`` and exact properties (bilinear interpolation repro
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -1225,6 +1226,68 @@ class TestDirectGather:
             grads.append((out.detach(), x.grad, h.grad))
         for a, b in zip(*grads, strict=True):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+    def test_a_fresh_output_is_kept_and_reused_only_when_nothing_holds_it(self, monkeypatch):
+        # glibc's default malloc (a fresh mapping every call, here by mincore's word): the output is
+        # kept; the next call writes into it only once the caller has dropped it and nothing of it is
+        # saved by autograd; a live result is never overwritten; release_workspaces drops it.
+        if not S_._MKL or S_._mincore() is None:
+            pytest.skip("needs MKL and mincore")
+        monkeypatch.setattr(S_, "_mincore", lambda: lambda page: False)
+        g.release_workspaces()
+        f, cam = self._big()
+        with torch.no_grad():
+            expect = g.bev_warp(f, **cam).clone()
+            a = g.bev_warp(f, **cam)
+            ptr = a.data_ptr()
+            b = g.bev_warp(2 * f, **cam)  # a is alive: a fresh output, a untouched
+            assert b.data_ptr() != ptr and torch.equal(a, expect)
+            torch.testing.assert_close(b, 2 * expect, rtol=1e-6, atol=1e-5)
+            del a, b
+            c = g.bev_warp(f, **cam)  # b's storage is free now (the newest kept): reused
+            assert torch.equal(c, expect)
+            ptr_c = c.data_ptr()
+            view = c[0, :1]  # a view keeps the storage in use
+            del c
+            d = g.bev_warp(f, **cam)
+            assert d.data_ptr() != ptr_c and torch.equal(view, expect[0, :1])
+            del d, view
+        x = f.clone().requires_grad_()
+        out = g.bev_warp(x, **cam)  # reuses a kept output under autograd too
+        saved = out * 2.0  # autograd saves nothing of out here; the caller holds it
+        with torch.no_grad():
+            other = g.bev_warp(3 * f, **cam)
+        assert other.data_ptr() != out.data_ptr() and torch.equal(out.detach(), expect)
+        (out * saved).sum().backward()
+        torch.testing.assert_close(saved.detach(), 2 * expect)
+        del out, saved, other
+        with torch.inference_mode():  # kept tensors are ordinary ones: written into under autograd later
+            e = g.bev_warp(f, **cam)
+            assert not e.is_inference() and torch.equal(e, expect)
+        del e
+        assert torch.equal(g.bev_warp(f.clone().requires_grad_(), **cam).detach(), expect)
+        g.release_workspaces()
+        assert not S_._workspaces.outputs and S_._workspaces.table is None
+
+    def test_at_most_a_few_outputs_are_kept(self, monkeypatch):
+        monkeypatch.setattr(S_, "_workspaces", threading.local())
+        for n in range(S_._KEPT_OUTPUTS + 2):
+            S_._keep_output(torch.empty(n + 1, 3))
+        kept = S_._workspaces.outputs
+        assert [k[0] for k in kept] == list(range(3, S_._KEPT_OUTPUTS + 3))  # the newest shapes
+        t = torch.empty(4, 3)
+        S_._keep_output(t)  # the newest of its shape replaces the older one
+        assert len(kept) == S_._KEPT_OUTPUTS and kept[(4, 3, t.dtype, t.device)] is t
+        like = torch.empty(0)
+        v = S_._kept_output(4, 3, like)  # handed out as a view of the kept tensor
+        assert v is not t and v.data_ptr() == t.data_ptr() and v.shape == (4, 3)
+        assert S_._kept_output(4, 3, like) is None  # held by the caller (v)
+        w = v[1:]
+        del v
+        assert S_._kept_output(4, 3, like) is None  # a view of it is still held (w)
+        del w
+        assert S_._kept_output(4, 3, like).data_ptr() == t.data_ptr()
+        assert S_._kept_output(4, 3, torch.empty(0, dtype=f64)) is None  # another dtype
 
     def test_fresh_rows_advise_huge_pages_inside_their_own_pages(self, monkeypatch):
         calls = []
