@@ -232,8 +232,8 @@ def _kept_output(n: int, c: int, like: Tensor) -> Tensor | None:
     reporting) even huge pages fault in slowly when the calls are a second or more apart
     (``benchmarks/bench_warp_spaced.py``). A kept tensor is handed out again only when no tensor
     shares its storage (the caller dropped the previous result, autograd saved nothing of it): a result
-    still in use is never overwritten. Under the ``sdca`` commands' retained heap the outputs come
-    from resident heap blocks, are not fresh mappings, and nothing is kept.
+    still in use is never overwritten. Under the ``sdca`` commands' retained heap an output is a fresh
+    mapping only while the heap grows (the first calls); the one kept then is reused like any other.
     """
     kept = getattr(_workspaces, "outputs", None)
     if not kept:
