@@ -111,18 +111,21 @@ def _project(
 
 
 def _taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.dtype):
-    """The two linear-interpolation taps along one axis: ``(j0, j1), (w0, w1)``, each shaped like coord.
+    """The two linear-interpolation taps along one axis: ``(j0, j1), (w0, w1), (m0, m1)``, shaped like coord.
 
     ``coord`` lies in ``[-1, size]`` (clamped: beyond it every tap is outside anyway). Taps outside
     ``[0, size)`` get weight 0 (and zero derivative) and a clamped, valid index: grid_sample's zero
-    padding without a padded copy. Weights come in ``dtype``, indices in ``index_dtype``.
+    padding without a padded copy. ``m``: 1 where the tap is inside (the weights' derivatives in the
+    fractional coordinate are ``-m0`` and ``m1``). Weights and masks come in ``dtype``, indices in
+    ``index_dtype``; the weights are differentiable in ``coord`` (``floor`` has zero derivative).
     """
     c0 = torch.floor(coord.detach())
-    frac = (coord - c0).to(dtype)  # differentiable in coord (floor has zero derivative)
+    frac = (coord - c0).to(dtype)
     i0 = c0.to(index_dtype)  # in [-1, size]
     i1 = i0 + 1
     j0, j1 = i0.clamp(0, size - 1), i1.clamp(0, size - 1)
-    return (j0, j1), ((1 - frac) * (i0 == j0), frac * (i1 == j1))
+    m0, m1 = (i0 == j0).to(dtype), (i1 == j1).to(dtype)
+    return (j0, j1), ((1 - frac) * m0, frac * m1), (m0, m1)
 
 
 #: Bytes in the blocks of the tiled transpose: one cache line.
@@ -193,13 +196,7 @@ def _workspace(shape: tuple[int, ...], like: Tensor) -> Tensor | None:
     if math.prod(shape) * like.element_size() < _WORKSPACE_MIN_BYTES:
         return None
     kept = getattr(_workspaces, "table", None)
-    # The use count of an unshared storage is 2 here: the kept tensor and the temporary storage object.
-    if (
-        kept is not None
-        and tuple(kept.shape) == shape
-        and kept.dtype == like.dtype
-        and torch._C._storage_Use_Count(kept.untyped_storage()._cdata) <= 2
-    ):
+    if kept is not None and tuple(kept.shape) == shape and kept.dtype == like.dtype and _unshared(kept):
         return kept
     # An ordinary tensor even when first made in inference mode: later calls write into it outside it.
     with torch.inference_mode(False):
@@ -641,12 +638,20 @@ def _min_depth(grad_dtype: torch.dtype, min_depth: float = 0.0) -> float:
 
 def _coords_at(X: Tensor, Y: Tensor, w: Tensor, size: tuple[int, int], thr: float) -> tuple[Tensor, Tensor]:
     """:func:`_coords` with the depth threshold ``thr`` given."""
+    u, v, _, _, _ = _front_coords(X, Y, w, size, thr)
+    return u, v
+
+
+def _front_coords(X: Tensor, Y: Tensor, w: Tensor, size: tuple[int, int], thr: float):
+    """:func:`_coords_at`'s ``(u, v)`` and its parts: ``front`` (depth above ``thr``), the safe depth
+    ``w_safe`` and the unclamped quotients ``(X / w_safe, Y / w_safe)``."""
     H, W = size
     front = w > thr
     w_safe = torch.where(front, w, 1.0)
-    u = torch.where(front, X / w_safe, -1.0).clamp(-1, W)
-    v = torch.where(front, Y / w_safe, -1.0).clamp(-1, H)
-    return u, v
+    ur, vr = X / w_safe, Y / w_safe
+    u = torch.where(front, ur, -1.0).clamp(-1, W)
+    v = torch.where(front, vr, -1.0).clamp(-1, H)
+    return u, v, front, w_safe, (ur, vr)
 
 
 def _tap_table(u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype) -> Taps:
@@ -670,8 +675,8 @@ def _tap_parts(u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch
     """The taps of ``(u, v)``: ``idx (N, 4)``, ``wts (N, 4)`` and the parts the weights' derivative needs,
     ``(wu0, wu1, mu0, mu1, wv0, wv1, mv0, mv1)`` (the linear weights and inside masks of each axis)."""
     H, W = size
-    (u0, u1), (wu0, wu1), (mu0, mu1) = _axis_taps(u, W, dtype, itype)
-    (v0, v1), (wv0, wv1), (mv0, mv1) = _axis_taps(v, H, dtype, itype)
+    (u0, u1), (wu0, wu1), (mu0, mu1) = _taps(u, W, dtype, itype)
+    (v0, v1), (wv0, wv1), (mv0, mv1) = _taps(v, H, dtype, itype)
     base = torch.arange(B, device=u.device, dtype=itype).view(B, 1, 1, 1) * (H * W)
     r0, r1 = v0 * W + base, v1 * W + base  # row-shaped in the separable case
     # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
@@ -715,11 +720,7 @@ class _ProjectedTaps(torch.autograd.Function):
     @staticmethod
     def forward(ctx, X, Y, w, B: int, size: tuple[int, int], dtype: torch.dtype, itype, thr: float):
         H, W = size
-        front = w > thr
-        w_safe = torch.where(front, w, 1.0)
-        ur, vr = X / w_safe, Y / w_safe
-        u = torch.where(front, ur, -1.0).clamp(-1, W)  # as _coords
-        v = torch.where(front, vr, -1.0).clamp(-1, H)
+        u, v, front, w_safe, (ur, vr) = _front_coords(X, Y, w, size, thr)
         idx, wts, parts = _tap_parts(u, v, B, size, dtype, itype)
         inv = torch.where(front, 1.0 / w_safe, 0.0)
         ku = inv * ((ur >= -1) & (ur <= W))  # torch.clamp passes the gradient at its bounds
@@ -748,17 +749,6 @@ class _ProjectedTaps(torch.autograd.Function):
         return gX, gY, gw, None, None, None, None, None
 
 
-def _axis_taps(coord: Tensor, size: int, dtype: torch.dtype, index_dtype: torch.dtype):
-    """:func:`_taps` and the inside masks: ``(j0, j1), (w0, w1), (m0, m1)``, masks in ``dtype``."""
-    c0 = torch.floor(coord)
-    frac = (coord - c0).to(dtype)
-    i0 = c0.to(index_dtype)  # in [-1, size]
-    i1 = i0 + 1
-    j0, j1 = i0.clamp(0, size - 1), i1.clamp(0, size - 1)
-    m0, m1 = (i0 == j0).to(dtype), (i1 == j1).to(dtype)
-    return (j0, j1), ((1 - frac) * m0, frac * m1), (m0, m1)
-
-
 def _composed_grads(ctx, X: Tensor, Y: Tensor, w: Tensor, grad: Tensor) -> list[Tensor | None]:
     """:class:`_ProjectedTaps`'s backward under ``create_graph``: autograd through the composed ops."""
     B, size, dtype, itype, thr = ctx.args
@@ -775,11 +765,8 @@ def _composed_grads(ctx, X: Tensor, Y: Tensor, w: Tensor, grad: Tensor) -> list[
 def _composed_weights(
     u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch.dtype, itype: torch.dtype
 ) -> Tensor:
-    """The tap weights of :func:`_tap_parts` from differentiable ops (the ``create_graph`` backward)."""
-    H, W = size
-    _, (wu0, wu1) = _taps(u, W, dtype, itype)
-    _, (wv0, wv1) = _taps(v, H, dtype, itype)
-    return torch.stack([wv0 * wu0, wv0 * wu1, wv1 * wu0, wv1 * wu1], dim=-1).reshape(-1, 4)
+    """The tap weights of :func:`_tap_parts`, recorded by autograd (the ``create_graph`` backward)."""
+    return _tap_parts(u, v, B, size, dtype, itype)[1]
 
 
 def _gather_rows(
