@@ -345,9 +345,35 @@ def _bev_grid(cam: _Camera, size: tuple[int, int]) -> Projection:
     broadcast ``R v^B + (P + h' Q)``, and ``X`` adds ``e_0 u^B``: a few dozen small ops instead of
     building, checking and applying ``(B, M, 3, 3)`` matrices. Values agree with
     ``_project(image_from_bev(...))`` to rounding. Returns ``X (B, M, H_B, W_B)``, ``Y, w (B, M, H_B, 1)``.
+
+    On the CPU in eager mode the per-camera coefficients ``e_0, R, P + h' Q`` are computed in Python
+    floats, with their derivatives in closed form (:class:`_CameraGrid`); elsewhere, and for second
+    derivatives, by the tensor ops of :func:`_coefficients`. Both give the same values.
     """
+    cam_args = (cam.height, cam.pitch, cam.fu, cam.fv, cam.uc, cam.vc, cam.plane_heights)
+    if cam.height.device.type == "cpu" and cam.height.dtype == torch.float64 and not _compiling():
+        X, Y, w = _CameraGrid.apply(*cam_args, size)
+    else:
+        X, Y, w = _grid_rows(*_coefficients(*cam_args, size), size)
+    return Projection(X, Y, w, cam.dtype)
+
+
+def _compiling() -> bool:
+    return torch.compiler.is_compiling()
+
+
+_ENTRY_MESSAGE = (
+    f"the camera arguments give a homography that must be finite with entries below {_MAX_ENTRY:g} in "
+    "magnitude (check the intrinsics and plane heights)"
+)
+
+
+def _coefficients(
+    h: Tensor, th: Tensor, fu: Tensor, fv: Tensor, uc: Tensor, vc: Tensor, ph: Tensor, size: tuple[int, int]
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_bev_grid`'s per-camera coefficients in tensor ops: ``e0 (B,)``, ``R (3, B)`` and
+    ``const = P + h' Q (3, B, M)``, checked finite and below :data:`_MAX_ENTRY` in magnitude."""
     Hb, Wb = size
-    h, th, fu, fv, uc, vc = cam.height, cam.pitch, cam.fu, cam.fv, cam.uc, cam.vc
     a, b = torch.cos(th), torch.sin(th)
     s = (2.0 / Hb) * (vc * h) / (b * (vc * a + fv * b))  # the BEV scale (homography._scale)
     c = h * a / b + s * (Hb / 2)  # world x of BEV row v^B = 0
@@ -357,21 +383,169 @@ def _bev_grid(cam: _Camera, size: tuple[int, int]) -> Projection:
     R = torch.stack([uc * a, g, a]) * -s
     P = torch.stack([uc * a * c - fu * d, g * c, a * c])
     Q = torch.stack([uc * b, fv * a + vc * b, b])
-    hp = h.unsqueeze(-1) - cam.plane_heights  # (B, M)
+    hp = h.unsqueeze(-1) - ph  # (B, M)
     const = P.unsqueeze(-1) + Q.unsqueeze(-1) * hp  # (3, B, M)
     e0 = fu * s
     # Finite entries below _MAX_ENTRY: the check _check_matrices makes of the (B, M, 3, 3) matrices.
-    check_value(
-        (torch.cat([const.flatten(), R.flatten(), e0]).abs() < _MAX_ENTRY),
-        f"the camera arguments give a homography that must be finite with entries below {_MAX_ENTRY:g} in "
-        "magnitude (check the intrinsics and plane heights)",
-    )
-    ub = _arange(Wb, h.dtype, h.device)
-    vb = _arange(Hb, h.dtype, h.device).unsqueeze(-1)
+    check_value((torch.cat([const.flatten(), R.flatten(), e0]).abs() < _MAX_ENTRY), _ENTRY_MESSAGE)
+    return e0, R, const
+
+
+def _grid_rows(e0: Tensor, R: Tensor, const: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+    """``X = e0 u^B + R_0 v^B + const_0`` ``(B, M, H_B, W_B)``; ``Y, w``: rows 1, 2 ``(B, M, H_B, 1)``."""
+    Hb, Wb = size
+    ub = _arange(Wb, e0.dtype, e0.device)
+    vb = _arange(Hb, e0.dtype, e0.device).unsqueeze(-1)
     rows = R[:, :, None, None, None] * vb + const[..., None, None]  # (3, B, M, H_B, 1)
     X, Y, w = rows.unbind(0)
     X = e0[:, None, None, None] * ub + X
-    return Projection(X, Y, w, cam.dtype)
+    return X, Y, w
+
+
+class _CameraGrid(torch.autograd.Function):
+    """``(h, θ, fu, fv, uc, vc, h0) -> (X, Y, w)`` of :func:`_bev_grid`, the coefficients in Python floats.
+
+    :func:`_coefficients` is ~35 tensor ops on ``(B,)`` tensors, and autograd through them as many
+    nodes again: for a small warp (B = 1) that was an eighth of forward+backward, all of it per-op
+    overhead. Here each camera's coefficients are the same arithmetic on Python floats (IEEE doubles,
+    the same operations in the same order; ``math.cos`` and ``math.sin`` may differ from ATen's
+    vectorised ones in the last bit), and the backward is their derivative in closed form
+    (:func:`_coefficient_grads`) after the grid's own reductions. Under ``create_graph`` the backward
+    runs :func:`_coefficients` and :func:`_grid_rows` through autograd, so second derivatives are
+    autograd's own.
+    """
+
+    @staticmethod
+    def forward(ctx, h, th, fu, fv, uc, vc, ph, size: tuple[int, int]):
+        cams = torch.stack([h, th, fu, fv, uc, vc], 1).tolist()  # B lists of 6
+        phs = ph.tolist()  # B lists of M
+        coef = [_camera_coefficients(*cam, hs, size) for cam, hs in zip(cams, phs, strict=True)]
+        if checks_mode() != "off" and not all(abs(x) < _MAX_ENTRY for row in coef for x in row):
+            raise ValueError(_ENTRY_MESSAGE)
+        M = ph.shape[1]
+        t = torch.tensor(coef, dtype=h.dtype, device=h.device)  # (B, 4 + 3 M): e0, R, const
+        e0, R, const = t[:, 0], t[:, 1:4].t(), t[:, 4:].view(-1, 3, M).transpose(0, 1)
+        ctx.size, ctx.cams, ctx.phs = size, cams, phs
+        ctx.save_for_backward(h, th, fu, fv, uc, vc, ph)
+        return _grid_rows(e0, R, const, size)
+
+    @staticmethod
+    def backward(ctx, gX: Tensor, gY: Tensor, gw: Tensor):
+        need = ctx.needs_input_grad[:7]
+        if torch.is_grad_enabled() and not _compiling():  # create_graph: autograd through the tensor ops
+            ins = ctx.saved_tensors
+            wrt = [t for t, n in zip(ins, need, strict=True) if n]
+            with torch.enable_grad():
+                outs = _grid_rows(*_coefficients(*ins, ctx.size), ctx.size)
+                got = list(torch.autograd.grad(outs, wrt, (gX, gY, gw), create_graph=True, allow_unused=True))
+            return (*(got.pop(0) if n else None for n in need), None)
+        Hb, Wb = ctx.size
+        # The grid's adjoints: of e0, the sum of gX u^B; per row, of const the row's sum (X summed over
+        # its columns), of R that times v^B.
+        ge0 = gX.sum(dim=(1, 2)) @ _arange(Wb, gX.dtype, gX.device)  # (B,)
+        grows = torch.stack([gX.sum(-1), gY.squeeze(-1), gw.squeeze(-1)], 1)  # (B, 3, M, H_B)
+        gR = (grows @ _arange(Hb, gX.dtype, gX.device)).sum(-1)  # (B, 3)
+        gconst = grows.sum(-1)  # (B, 3, M)
+        grads = [
+            _coefficient_grads(cam, hs, e, r, c, ctx.size)
+            for cam, hs, e, r, c in zip(
+                ctx.cams, ctx.phs, ge0.tolist(), gR.tolist(), gconst.tolist(), strict=True
+            )
+        ]
+        gcam = torch.tensor([cg for cg, _ in grads], dtype=gX.dtype, device=gX.device)  # (B, 6)
+        gph = torch.tensor([pg for _, pg in grads], dtype=gX.dtype, device=gX.device)  # (B, M)
+        return (*(gcam[:, i] if need[i] else None for i in range(6)), gph if need[6] else None, None)
+
+
+def _camera_coefficients(
+    h: float, th: float, fu: float, fv: float, uc: float, vc: float, phs: list[float], size: tuple[int, int]
+) -> list[float]:
+    """One camera's ``[e0, R_0, R_1, R_2, const_0 (M), const_1 (M), const_2 (M)]``, as
+    :func:`_coefficients` computes them (the same operations in the same order)."""
+    Hb, Wb = size
+    a, b = math.cos(th), math.sin(th)
+    s = (2.0 / Hb) * (vc * h) / (b * (vc * a + fv * b))
+    c = h * a / b + s * (Hb / 2)
+    d = s * (Wb / 2)
+    g = vc * a - fv * b
+    P = (uc * a * c - fu * d, g * c, a * c)
+    Q = (uc * b, fv * a + vc * b, b)
+    hp = [h - x for x in phs]
+    return [fu * s, uc * a * -s, g * -s, a * -s, *(P[i] + Q[i] * y for i in range(3) for y in hp)]
+
+
+def _coefficient_grads(
+    cam: list[float],
+    phs: list[float],
+    ge0: float,
+    gR: list[float],
+    gconst: list[list[float]],
+    size: tuple[int, int],
+) -> tuple[list[float], list[float]]:
+    """The reverse sweep of :func:`_camera_coefficients`: from the adjoints of ``e0``, ``R (3,)`` and
+    ``const (3, M)`` to those of ``(h, θ, fu, fv, uc, vc)`` and of the plane heights ``(M,)``.
+
+    With ``a = cos θ``, ``b = sin θ``, ``D = vc a + fv b``, ``s = (2 / H_B) vc h / (b D)``,
+    ``c = h a / b + s H_B / 2``, ``d = s W_B / 2``, ``g = vc a - fv b``, ``R = -s (uc a, g, a)``,
+    ``P = (uc a c - fu d, g c, a c)``, ``Q = (uc b, fv a + vc b, b)``, ``const = P + Q (h - h0)`` and
+    ``e0 = fu s``, each block below reads one of these backwards (``A, S``: the adjoints of ``a, b``;
+    ``Gs, Gc, Gd, Gg``: of ``s, c, d, g``). ``h ≥ HEIGHT_MIN``, ``θ ≥ PITCH_MIN`` and ``vc, fv > 0``
+    keep every quotient finite.
+    """
+    Hb, Wb = size
+    h, th, fu, fv, uc, vc = cam
+    a, b = math.cos(th), math.sin(th)
+    D = vc * a + fv * b
+    s = (2.0 / Hb) * (vc * h) / (b * D)
+    c = h * a / b + s * (Hb / 2)
+    d = s * (Wb / 2)
+    g = vc * a - fv * b
+    Q = (uc * b, fv * a + vc * b, b)
+    hp = [h - x for x in phs]
+    gP = [sum(row) for row in gconst]
+    gQ = [sum(x * y for x, y in zip(row, hp, strict=True)) for row in gconst]
+    ghp = [gconst[0][m] * Q[0] + gconst[1][m] * Q[1] + gconst[2][m] * Q[2] for m in range(len(phs))]
+    gh = sum(ghp)  # const = P + Q (h - h0)
+    # P = (uc a c - fu d, g c, a c)
+    guc = gP[0] * a * c
+    gfu = -gP[0] * d
+    A = gP[0] * uc * c + gP[2] * c
+    Gc = gP[0] * uc * a + gP[1] * g + gP[2] * a
+    Gd = -gP[0] * fu
+    Gg = gP[1] * c
+    # Q = (uc b, fv a + vc b, b)
+    guc += gQ[0] * b
+    gfv = gQ[1] * a
+    gvc = gQ[1] * b
+    A += gQ[1] * fv
+    S = gQ[0] * uc + gQ[1] * vc + gQ[2]
+    # R = -s (uc a, g, a), e0 = fu s
+    Gs = ge0 * fu - (gR[0] * uc * a + gR[1] * g + gR[2] * a)
+    gfu += ge0 * s
+    guc -= gR[0] * s * a
+    A -= (gR[0] * uc + gR[2]) * s
+    Gg -= gR[1] * s
+    # d = s W_B / 2, c = h a / b + s H_B / 2
+    Gs += Gd * (Wb / 2) + Gc * (Hb / 2)
+    gh += Gc * a / b
+    A += Gc * h / b
+    S -= Gc * h * a / (b * b)
+    # g = vc a - fv b
+    gvc += Gg * a
+    gfv -= Gg * b
+    A += Gg * vc
+    S -= Gg * fv
+    # s = (2 / H_B) vc h / (b D), D = vc a + fv b
+    k = (2.0 / Hb) / (b * D)
+    gh += Gs * k * vc
+    gvc += Gs * k * h
+    S -= Gs * s / b
+    GD = -Gs * s / D
+    gvc += GD * a
+    gfv += GD * b
+    A += GD * vc
+    S += GD * fv
+    return [gh, S * a - A * b, gfu, gfv, guc, gvc], [-x for x in ghp]
 
 
 def _arange(n: int, dtype: torch.dtype, device: torch.device) -> Tensor:

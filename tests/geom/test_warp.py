@@ -1125,14 +1125,15 @@ class TestOverhead:
         assert "aten::_embedding_bag_forward_only" in ops and "aten::_embedding_bag" not in ops
 
     def test_geometry_is_a_few_dozen_ops(self):
-        # The camera check, clamps and the 9 planes' grid from the homography entries directly: 98 ops on
-        # 2026-12-17 (153 when the (B, M, 3, 3) matrices were built, checked and applied).
+        # The camera check, clamps and the 9 planes' grid from the homography entries directly: 87 ops on
+        # 2026-12-17 with the coefficients in floats (98 in tensor ops, 153 when the (B, M, 3, 3)
+        # matrices were built, checked and applied).
         cam = _cam(1, dtype=torch.float32, scale=1 / 8)
         args = W_.CameraArgs(*cam.values(), None, None, (*g.HEAD_PLANE_HEIGHTS, 0.0))
         f = torch.randn(1, 4, 48, 64)
         with torch.no_grad():
             ops = _top_level_ops(lambda: W_._bev_geometry(f, (48, 64), (48, 64), args))
-        assert len(ops) <= 110, len(ops)
+        assert len(ops) <= 95, len(ops)
 
     def test_grid_from_the_entries_equals_the_projected_homographies(self):
         # _bev_grid against _project(image_from_bev(...)), the matrices built and applied in full.
@@ -1145,6 +1146,75 @@ class TestOverhead:
         for a, b in zip(got[:3], expect, strict=True):
             assert a.shape == b.shape
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-9)
+
+    @staticmethod
+    def _camera_leaves(B: int, M: int, gen: torch.Generator, pitch=None):
+        u = lambda lo, hi, *shape: lo + (hi - lo) * torch.rand(*(shape or (B,)), generator=gen, dtype=f64)
+        th = u(W_.PITCH_MIN, math.pi / 2) if pitch is None else torch.full((B,), pitch, dtype=f64)
+        # Plane heights up to 1.5 camera heights: planes above the camera too.
+        h = u(0.5, 12.0)
+        leaves = [
+            h,
+            th,
+            u(5.0, 80.0),
+            u(5.0, 80.0),
+            u(-10.0, 40.0),
+            u(1.0, 30.0),
+            1.5 * h[:, None] * u(-1, 1, B, M),
+        ]
+        return [t.clone().requires_grad_() for t in leaves]
+
+    def test_float_coefficients_equal_the_tensor_ops(self):
+        # _CameraGrid (the CPU path: coefficients in Python floats) against _coefficients + _grid_rows (the
+        # tensor ops autograd records, the path on accelerators and under torch.compile): values, and
+        # gradients against autograd through the tensor ops.
+        gen = torch.Generator().manual_seed(3)
+        size = (40, 56)
+        ins = self._camera_leaves(5, 3, gen)
+        got = W_._CameraGrid.apply(*ins, size)
+        expect = W_._grid_rows(*W_._coefficients(*ins, size), size)
+        outs = [torch.randn(t.shape, generator=gen, dtype=f64) for t in expect]
+        for a, b in zip(got, expect, strict=True):
+            assert a.shape == b.shape
+            torch.testing.assert_close(a, b, rtol=1e-15, atol=1e-12)  # libm's cos against ATen's
+        ga = torch.autograd.grad(got, ins, outs)
+        gb = torch.autograd.grad(expect, ins, outs)
+        for a, b in zip(ga, gb, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11 * float(b.abs().max()))
+
+    @settings(max_examples=40, deadline=None)
+    @given(
+        seed=st.integers(0, 2**31 - 1),
+        pitch=st.one_of(st.none(), st.sampled_from([W_.PITCH_MIN, math.pi / 2])),  # and the ends
+        planes=st.integers(1, 4),
+        bev=st.tuples(st.integers(1, 9), st.integers(1, 9)),
+    )
+    def test_float_coefficient_gradients_over_the_pose_range(self, seed, pitch, planes, bev):
+        # The closed-form reverse sweep against autograd through the tensor ops, over the whole pitch
+        # range (both ends), heights, intrinsics, plane heights above and below the camera, BEV sizes.
+        gen = torch.Generator().manual_seed(seed)
+        ins = self._camera_leaves(2, planes, gen, pitch)
+        got = W_._CameraGrid.apply(*ins, bev)
+        outs = [torch.randn(t.shape, generator=gen, dtype=f64) for t in got]
+        ga = torch.autograd.grad(got, ins, outs)
+        gb = torch.autograd.grad(W_._grid_rows(*W_._coefficients(*ins, bev), bev), ins, outs)
+        for a, b in zip(ga, gb, strict=True):
+            assert torch.isfinite(a).all()
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9 * float(b.abs().max()))
+
+    def test_float_coefficients_gradcheck(self):
+        # float64 gradcheck, and gradgradcheck: under create_graph the backward runs the tensor ops.
+        gen = torch.Generator().manual_seed(5)
+        ins = tuple(self._camera_leaves(2, 2, gen))
+        fn = lambda *a: W_._CameraGrid.apply(*a, (4, 5))
+        assert torch.autograd.gradcheck(fn, ins)
+        assert torch.autograd.gradgradcheck(fn, ins)
+
+    def test_float_coefficients_check_the_entries(self):
+        # The homography-entry check of the tensor ops holds on the float path: one clear ValueError.
+        ins = [torch.tensor([v], dtype=f64) for v in (5.0, 0.5, 1e200, 10.0, 8.0, 6.0)]
+        with pytest.raises(ValueError, match="entries below 1e\\+100"):
+            W_._CameraGrid.apply(*ins, torch.zeros(1, 1, dtype=f64), (4, 5))
 
     def test_a_table_that_fits_in_cache_is_one_copy(self):
         # B 1, C 64, 48x64 (0.8 MiB): one permuted copy (2x faster there than the two tiled copies,
