@@ -38,6 +38,32 @@ _INT32_ROWS = 2**31 - 1
 _INT16_ROWS = 2**15 - 1
 
 
+#: At most this many index ranges are kept (:func:`_steps`).
+_KEPT_STEPS = 16
+_steps_kept: dict[tuple, Tensor] = {}
+
+
+def _steps(end: int, step: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``torch.arange(0, end, step)``, kept (the newest :data:`_KEPT_STEPS` of them) for reuse.
+
+    The CSR row pointers, bag offsets and batch bases of the gather are ranges of the problem's size:
+    made fresh, they were ~10 % of a small warp's forward+backward (B 1, C 64). Callers never write into
+    them. Made outside inference mode, so that autograd may save them; under :func:`torch.compile` in
+    the graph.
+    """
+    if torch.compiler.is_compiling():
+        return torch.arange(0, end, step, dtype=dtype, device=device)
+    key = (end, step, dtype, device)
+    t = _steps_kept.pop(key, None)
+    if t is None:
+        with torch.inference_mode(False):
+            t = torch.arange(0, end, step, dtype=dtype, device=device)
+        while len(_steps_kept) >= _KEPT_STEPS:
+            _steps_kept.pop(next(iter(_steps_kept)), None)
+    _steps_kept[key] = t  # the most recently used last
+    return t
+
+
 class Projection(NamedTuple):
     """A projected destination grid: homogeneous source coordinates and the gradients' dtype.
 
@@ -318,7 +344,7 @@ def _bag_offsets(rows: Tensor, n: int, dtype: torch.dtype | None = None) -> Tens
     ``dtype``: the offsets' (default ``rows``'s).
     """
     dtype = rows.dtype if dtype is None else dtype
-    starts = torch.arange(n, dtype=rows.dtype, device=rows.device)
+    starts = _steps(n, 1, rows.dtype, rows.device)
     return torch.searchsorted(rows, starts, out_int32=dtype == torch.int32).to(dtype)
 
 
@@ -414,14 +440,14 @@ def _tap_dots(grad: Tensor, table: Tensor, idx: Tensor, wts: Tensor) -> Tensor:
         and table.shape[1] <= _SAMPLED_MAX_CHANNELS
         and n > 0
     ):
-        crow = torch.arange(0, n * k + 1, k, dtype=flat.dtype, device=flat.device)
+        crow = _steps(n * k + 1, k, flat.dtype, flat.device)
         with warnings.catch_warnings():  # "sparse CSR support is in beta": a stable op for this use
             warnings.simplefilter("ignore", UserWarning)
             pattern = torch.sparse_csr_tensor(
                 crow, flat, wts.detach().reshape(-1), size=(n, table.shape[0]), check_invariants=False
             )
             return torch.sparse.sampled_addmm(pattern, grad, table.t(), beta=0.0).values().view(n, k)
-    offsets = torch.arange(0, n * k, k, dtype=flat.dtype, device=flat.device)
+    offsets = _steps(n * k, k, flat.dtype, flat.device)
     bag_of = torch.arange(n * k, dtype=flat.dtype, device=flat.device).div_(k, rounding_mode="floor")
     return torch.ops.aten._embedding_bag_per_sample_weights_backward(
         grad, table, flat, offsets, bag_of, 0, -1
@@ -577,7 +603,7 @@ def _bag_sum(idx: Tensor, table: Tensor, wts: Tensor, out: Tensor) -> Tensor:
     n, k = idx.shape
     if n == 0:
         return out
-    crow = torch.arange(0, n * k + 1, k, dtype=idx.dtype, device=idx.device)
+    crow = _steps(n * k + 1, k, idx.dtype, idx.device)
     with warnings.catch_warnings():  # "sparse CSR support is in beta": a stable op for this use
         warnings.simplefilter("ignore", UserWarning)
         A = torch.sparse_csr_tensor(
@@ -677,7 +703,7 @@ def _tap_parts(u: Tensor, v: Tensor, B: int, size: tuple[int, int], dtype: torch
     H, W = size
     (u0, u1), (wu0, wu1), (mu0, mu1) = _taps(u, W, dtype, itype)
     (v0, v1), (wv0, wv1), (mv0, mv1) = _taps(v, H, dtype, itype)
-    base = torch.arange(B, device=u.device, dtype=itype).view(B, 1, 1, 1) * (H * W)
+    base = _steps(B * H * W, H * W, itype, u.device).view(B, 1, 1, 1)
     r0, r1 = v0 * W + base, v1 * W + base  # row-shaped in the separable case
     # Four taps per pixel (dv, du); stacking full tensors beats broadcasting over size-2 inner dims.
     idx = torch.stack([r0 + u0, r0 + u1, r1 + u0, r1 + u1], dim=-1).reshape(-1, 4)

@@ -1216,6 +1216,19 @@ class TestOverhead:
         with pytest.raises(ValueError, match="entries below 1e\\+100"):
             W_._CameraGrid.apply(*ins, torch.zeros(1, 1, dtype=f64), (4, 5))
 
+    def test_kept_ranges(self):
+        # _steps: torch.arange's values, the same tensor again for the same range, at most _KEPT_STEPS
+        # kept (the least recently used dropped), and ordinary tensors even when made in inference mode.
+        S_._steps_kept.clear()
+        with torch.inference_mode():
+            a = S_._steps(10, 3, torch.int32, torch.device("cpu"))
+        assert not a.is_inference() and torch.equal(a, torch.arange(0, 10, 3, dtype=torch.int32))
+        assert S_._steps(10, 3, torch.int32, torch.device("cpu")) is a
+        for n in range(S_._KEPT_STEPS + 3):
+            S_._steps(100 + n, 1, torch.int64, torch.device("cpu"))
+        assert len(S_._steps_kept) == S_._KEPT_STEPS
+        assert S_._steps(10, 3, torch.int32, torch.device("cpu")) is not a  # dropped, made again
+
     def test_a_table_that_fits_in_cache_is_one_copy(self):
         # B 1, C 64, 48x64 (0.8 MiB): one permuted copy (2x faster there than the two tiled copies,
         # which win on tables past the cache); the 6 MiB table of B 2, C 256 keeps the tiles.
