@@ -53,6 +53,11 @@ AVX2_ENV = {
     "MKL_ENABLE_INSTRUCTIONS": "AVX2",  # MKL's sparse product (the gather) has its own dispatch too
 }
 POLICIES = ("retain", "system")
+#: ``(rounds, samples per round)`` of the forward and of forward+backward, per workload (default
+#: ``(3, 4), (2, 3)``). A small-case call takes milliseconds, and this VM's speed drifts over seconds (the
+#: same code measured 8.9 and 13.5 ms minutes apart): many short rounds put every method under the same
+#: drifts, where a few long ones let one method's block fall in a slow spell.
+ROUNDS = {"small": ((8, 2), (8, 2))}
 MARK_BEGIN, MARK_END = "<!-- bench_warp:begin -->", "<!-- bench_warp:end -->"
 
 
@@ -215,7 +220,7 @@ def measure(quick: bool, workloads: list[str], progress: Callable[[str], None] =
         ms = methods(p)
         if quick:
             ms = {k: v for k, v in ms.items() if k in QUICK_METHODS}
-        (rf, bf), (rb, bb) = ((1, 3), (1, 2)) if quick else ((3, 4), (2, 3))
+        (rf, bf), (rb, bb) = ((1, 3), (1, 2)) if quick else ROUNDS.get(wl, ((3, 4), (2, 3)))
         fwd = core.time_blocks({k: v["fwd"] for k, v in ms.items()}, rf, bf, progress)
         fb = core.time_blocks({k: v["fb"] for k, v in ms.items() if "fb" in v}, rb, bb, progress)
         peaks = {k: forward_peak_bytes(v["fwd"]) for k, v in ms.items()}
