@@ -26,6 +26,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -212,9 +213,32 @@ def allocator_info() -> str:
     return ", ".join([allocator.describe(), *knobs])
 
 
+def _cpu_seconds() -> tuple[float, float, float] | None:
+    """``(wall, busy, own)`` seconds: the clock, the whole machine's busy CPU time (``/proc/stat``, all
+    cores, steal left out) and this process's own CPU time; ``None`` without ``/proc/stat``."""
+    try:
+        with open("/proc/stat") as fh:
+            user, nice, system, _idle, _iowait, irq, softirq = map(int, fh.readline().split()[1:8])
+    except (OSError, ValueError):
+        return None
+    own = os.times()
+    busy = (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
+    return time.monotonic(), busy, own.user + own.system
+
+
+def _others_share(start: tuple | None, end: tuple | None) -> float | None:
+    """The share of the machine's CPU time that other processes used between two :func:`_cpu_seconds`."""
+    if start is None or end is None or end[0] <= start[0]:
+        return None
+    wall = end[0] - start[0]
+    others = (end[1] - start[1]) - (end[2] - start[2])
+    return max(0.0, others) / (wall * (os.cpu_count() or 1))
+
+
 def measure(quick: bool, workloads: list[str], progress: Callable[[str], None] = lambda _: None) -> dict:
     """Time, peak memory and errors of every method, in this process (its allocator policy)."""
     res: dict = {"allocator": allocator_info(), "load_before": os.getloadavg(), "workloads": {}}
+    start = _cpu_seconds()
     for wl in workloads:
         p = core.make_problem(*WORKLOADS[wl])
         ms = methods(p)
@@ -233,6 +257,7 @@ def measure(quick: bool, workloads: list[str], progress: Callable[[str], None] =
             "max_abs_error_vs_float64": errors(p, ms),
         }
     res["load_after"] = os.getloadavg()
+    res["others_cpu_share"] = _others_share(start, _cpu_seconds())
     return res
 
 
@@ -393,8 +418,17 @@ def verdicts(policy: str, wl: str, r: dict) -> list[tuple[str, float, bool]]:
     ]
 
 
+#: Other processes using more than this share of the machine's CPU time during a child's measurement
+#: mark its tables as noisy.
+OTHERS_MAX_SHARE = 0.05
+
+
 def _shared(res: dict, mi: dict) -> bool:
-    # The run itself adds about `threads` to the 1-minute load average it ends with.
+    share = res.get("others_cpu_share")
+    if share is not None:  # measured: CPU time of other processes while this child measured
+        return share > OTHERS_MAX_SHARE
+    # Else the 1-minute load average, which lags: the run itself adds about `threads` to it, and a child
+    # started right after another inherits that one's load.
     spare = 0.5 * (mi["cores"] or 1)
     return res["load_before"][0] > spare or res["load_after"][0] > (mi["threads"] or 1) + spare
 
@@ -415,6 +449,8 @@ def section(mi: dict, results: dict, command: str, prof: dict | None, quick: boo
     for policy, res in results.items():
         title = "the `sdca` commands' policy" if policy == "retain" else "glibc's default, as a library user"
         load = f"load average {res['load_before'][0]:.1f} before, {res['load_after'][0]:.1f} after"
+        if res.get("others_cpu_share") is not None:
+            load += f"; other processes used {100 * res['others_cpu_share']:.1f} % of the CPU time meanwhile"
         lines += [f"#### `SDCA_MALLOC={policy}`: {title}", "", f"Allocator: {res['allocator']}; {load}.", ""]
         if _shared(res, mi):
             lines += ["*Measured while other jobs ran: times and ratios are noisy.*", ""]

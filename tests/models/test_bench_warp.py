@@ -79,6 +79,25 @@ def test_verdicts_follow_the_ratios():
     assert [(round(v, 2), ok) for _, v, ok in small] == [(4.0, True), (5.0, True)]
 
 
+@pytest.mark.skipif(not Path("/proc/stat").exists(), reason="needs /proc/stat")
+def test_other_processes_cpu_time_marks_a_run_as_shared():
+    # Another process spinning while a child measures shows in its share of the machine's CPU time
+    # (half of it or more with one spinning process on 2 cores; nothing of it counts against the
+    # child's own time), and that share, not the lagging load average, decides the "noisy" mark.
+    import subprocess
+
+    spin = "import time\nt = time.time()\nwhile time.time() - t < 1.0: pass\n"
+    start = harness._cpu_seconds()
+    subprocess.run([sys.executable, "-c", spin], check=True)
+    share = harness._others_share(start, harness._cpu_seconds())
+    assert share is not None and share > 0.8 / (os.cpu_count() or 1)
+    mi = {"cores": 2, "threads": 2}
+    lagging = {"load_before": (1.9, 0, 0), "load_after": (1.9, 0, 0)}
+    assert not harness._shared({**lagging, "others_cpu_share": 0.01}, mi)
+    assert harness._shared({**lagging, "others_cpu_share": 0.3}, mi)
+    assert harness._shared(lagging, mi)  # without the share: the load average
+
+
 def test_readme_keeps_one_section_per_machine_kind(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(
