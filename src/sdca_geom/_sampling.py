@@ -46,10 +46,10 @@ _steps_kept: dict[tuple, Tensor] = {}
 def _steps(end: int, step: int, dtype: torch.dtype, device: torch.device) -> Tensor:
     """``torch.arange(0, end, step)``, kept (the newest :data:`_KEPT_STEPS` of them) for reuse.
 
-    The CSR row pointers, bag offsets and batch bases of the gather are ranges of the problem's size:
-    made fresh, they were ~10 % of a small warp's forward+backward (B 1, C 64). Callers never write into
-    them. Made outside inference mode, so that autograd may save them; under :func:`torch.compile` in
-    the graph.
+    The CSR row pointers, bag offsets and batch bases of the gather, and the BEV grid's column and row
+    indices, are ranges of the problem's size: made fresh, they were ~10 % of a small warp's
+    forward+backward (B 1, C 64). Callers never write into them. Made outside inference mode, so that
+    autograd may save them; under :func:`torch.compile` in the graph.
     """
     if torch.compiler.is_compiling():
         return torch.arange(0, end, step, dtype=dtype, device=device)

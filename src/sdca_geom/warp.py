@@ -63,6 +63,7 @@ from ._sampling import (
     _project,
     _release_workspaces,
     _sample,
+    _steps,
     _tap_table,
 )
 from .camera import GroundCamera
@@ -351,15 +352,15 @@ def _bev_grid(cam: _Camera, size: tuple[int, int]) -> Projection:
     derivatives, by the tensor ops of :func:`_coefficients`. Both give the same values.
     """
     cam_args = (cam.height, cam.pitch, cam.fu, cam.fv, cam.uc, cam.vc, cam.plane_heights)
-    if cam.height.device.type == "cpu" and cam.height.dtype == torch.float64 and not _compiling():
+    if (
+        cam.height.device.type == "cpu"
+        and cam.height.dtype == torch.float64
+        and not torch.compiler.is_compiling()
+    ):
         X, Y, w = _CameraGrid.apply(*cam_args, size)
     else:
         X, Y, w = _grid_rows(*_coefficients(*cam_args, size), size)
     return Projection(X, Y, w, cam.dtype)
-
-
-def _compiling() -> bool:
-    return torch.compiler.is_compiling()
 
 
 _ENTRY_MESSAGE = (
@@ -394,8 +395,8 @@ def _coefficients(
 def _grid_rows(e0: Tensor, R: Tensor, const: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
     """``X = e0 u^B + R_0 v^B + const_0`` ``(B, M, H_B, W_B)``; ``Y, w``: rows 1, 2 ``(B, M, H_B, 1)``."""
     Hb, Wb = size
-    ub = _arange(Wb, e0.dtype, e0.device)
-    vb = _arange(Hb, e0.dtype, e0.device).unsqueeze(-1)
+    ub = _steps(Wb, 1, e0.dtype, e0.device)
+    vb = _steps(Hb, 1, e0.dtype, e0.device).unsqueeze(-1)
     rows = R[:, :, None, None, None] * vb + const[..., None, None]  # (3, B, M, H_B, 1)
     X, Y, w = rows.unbind(0)
     X = e0[:, None, None, None] * ub + X
@@ -419,20 +420,23 @@ class _CameraGrid(torch.autograd.Function):
     def forward(ctx, h, th, fu, fv, uc, vc, ph, size: tuple[int, int]):
         cams = torch.stack([h, th, fu, fv, uc, vc], 1).tolist()  # B lists of 6
         phs = ph.tolist()  # B lists of M
-        coef = [_camera_coefficients(*cam, hs, size) for cam, hs in zip(cams, phs, strict=True)]
+        terms = [_camera_terms(*cam, size) for cam in cams]
+        coef = [_camera_coefficients(*c) for c in zip(cams, phs, terms, strict=True)]
         if checks_mode() != "off" and not all(abs(x) < _MAX_ENTRY for row in coef for x in row):
             raise ValueError(_ENTRY_MESSAGE)
         M = ph.shape[1]
         t = torch.tensor(coef, dtype=h.dtype, device=h.device)  # (B, 4 + 3 M): e0, R, const
         e0, R, const = t[:, 0], t[:, 1:4].t(), t[:, 4:].view(-1, 3, M).transpose(0, 1)
-        ctx.size, ctx.cams, ctx.phs = size, cams, phs
+        ctx.size, ctx.cams, ctx.phs, ctx.terms = size, cams, phs, terms
         ctx.save_for_backward(h, th, fu, fv, uc, vc, ph)
         return _grid_rows(e0, R, const, size)
 
     @staticmethod
     def backward(ctx, gX: Tensor, gY: Tensor, gw: Tensor):
         need = ctx.needs_input_grad[:7]
-        if torch.is_grad_enabled() and not _compiling():  # create_graph: autograd through the tensor ops
+        if (
+            torch.is_grad_enabled() and not torch.compiler.is_compiling()
+        ):  # create_graph: autograd through the tensor ops
             ins = ctx.saved_tensors
             wrt = [t for t, n in zip(ins, need, strict=True) if n]
             with torch.enable_grad():
@@ -442,14 +446,14 @@ class _CameraGrid(torch.autograd.Function):
         Hb, Wb = ctx.size
         # The grid's adjoints: of e0, the sum of gX u^B; per row, of const the row's sum (X summed over
         # its columns), of R that times v^B.
-        ge0 = gX.sum(dim=(1, 2)) @ _arange(Wb, gX.dtype, gX.device)  # (B,)
+        ge0 = gX.sum(dim=(1, 2)) @ _steps(Wb, 1, gX.dtype, gX.device)  # (B,)
         grows = torch.stack([gX.sum(-1), gY.squeeze(-1), gw.squeeze(-1)], 1)  # (B, 3, M, H_B)
-        gR = (grows @ _arange(Hb, gX.dtype, gX.device)).sum(-1)  # (B, 3)
+        gR = (grows @ _steps(Hb, 1, gX.dtype, gX.device)).sum(-1)  # (B, 3)
         gconst = grows.sum(-1)  # (B, 3, M)
         grads = [
-            _coefficient_grads(cam, hs, e, r, c, ctx.size)
-            for cam, hs, e, r, c in zip(
-                ctx.cams, ctx.phs, ge0.tolist(), gR.tolist(), gconst.tolist(), strict=True
+            _coefficient_grads(cam, hs, t, e, r, c, ctx.size)
+            for cam, hs, t, e, r, c in zip(
+                ctx.cams, ctx.phs, ctx.terms, ge0.tolist(), gR.tolist(), gconst.tolist(), strict=True
             )
         ]
         gcam = torch.tensor([cg for cg, _ in grads], dtype=gX.dtype, device=gX.device)  # (B, 6)
@@ -457,33 +461,56 @@ class _CameraGrid(torch.autograd.Function):
         return (*(gcam[:, i] if need[i] else None for i in range(6)), gph if need[6] else None, None)
 
 
-def _camera_coefficients(
-    h: float, th: float, fu: float, fv: float, uc: float, vc: float, phs: list[float], size: tuple[int, int]
-) -> list[float]:
-    """One camera's ``[e0, R_0, R_1, R_2, const_0 (M), const_1 (M), const_2 (M)]``, as
-    :func:`_coefficients` computes them (the same operations in the same order)."""
+class _Terms(NamedTuple):
+    """One camera's intermediate values in :func:`_coefficients` (floats): ``a = cos θ``, ``b = sin θ``,
+    ``D = vc a + fv b``, the BEV scale ``s``, ``c``, ``d``, ``g``, and ``P``, ``Q`` (3 each)."""
+
+    a: float
+    b: float
+    D: float
+    s: float
+    c: float
+    d: float
+    g: float
+    P: tuple[float, float, float]
+    Q: tuple[float, float, float]
+
+
+def _camera_terms(
+    h: float, th: float, fu: float, fv: float, uc: float, vc: float, size: tuple[int, int]
+) -> _Terms:
+    """:func:`_coefficients`'s intermediates for one camera, the same operations in the same order."""
     Hb, Wb = size
     a, b = math.cos(th), math.sin(th)
-    s = (2.0 / Hb) * (vc * h) / (b * (vc * a + fv * b))
+    D = vc * a + fv * b
+    s = (2.0 / Hb) * (vc * h) / (b * D)
     c = h * a / b + s * (Hb / 2)
     d = s * (Wb / 2)
     g = vc * a - fv * b
-    P = (uc * a * c - fu * d, g * c, a * c)
-    Q = (uc * b, fv * a + vc * b, b)
+    return _Terms(a, b, D, s, c, d, g, (uc * a * c - fu * d, g * c, a * c), (uc * b, fv * a + vc * b, b))
+
+
+def _camera_coefficients(cam: list[float], phs: list[float], t: _Terms) -> list[float]:
+    """One camera's ``[e0, R_0, R_1, R_2, const_0 (M), const_1 (M), const_2 (M)]`` from its terms, as
+    :func:`_coefficients` computes them (the same operations in the same order)."""
+    h, _, fu, _, uc, _ = cam
     hp = [h - x for x in phs]
-    return [fu * s, uc * a * -s, g * -s, a * -s, *(P[i] + Q[i] * y for i in range(3) for y in hp)]
+    R = (uc * t.a * -t.s, t.g * -t.s, t.a * -t.s)
+    return [fu * t.s, *R, *(t.P[i] + t.Q[i] * y for i in range(3) for y in hp)]
 
 
 def _coefficient_grads(
     cam: list[float],
     phs: list[float],
+    terms: _Terms,
     ge0: float,
     gR: list[float],
     gconst: list[list[float]],
     size: tuple[int, int],
 ) -> tuple[list[float], list[float]]:
     """The reverse sweep of :func:`_camera_coefficients`: from the adjoints of ``e0``, ``R (3,)`` and
-    ``const (3, M)`` to those of ``(h, θ, fu, fv, uc, vc)`` and of the plane heights ``(M,)``.
+    ``const (3, M)`` to those of ``(h, θ, fu, fv, uc, vc)`` and of the plane heights ``(M,)``, with the
+    forward's intermediates ``terms`` (:func:`_camera_terms`).
 
     With ``a = cos θ``, ``b = sin θ``, ``D = vc a + fv b``, ``s = (2 / H_B) vc h / (b D)``,
     ``c = h a / b + s H_B / 2``, ``d = s W_B / 2``, ``g = vc a - fv b``, ``R = -s (uc a, g, a)``,
@@ -493,14 +520,8 @@ def _coefficient_grads(
     keep every quotient finite.
     """
     Hb, Wb = size
-    h, th, fu, fv, uc, vc = cam
-    a, b = math.cos(th), math.sin(th)
-    D = vc * a + fv * b
-    s = (2.0 / Hb) * (vc * h) / (b * D)
-    c = h * a / b + s * (Hb / 2)
-    d = s * (Wb / 2)
-    g = vc * a - fv * b
-    Q = (uc * b, fv * a + vc * b, b)
+    h, _, fu, fv, uc, vc = cam
+    a, b, D, s, c, d, g, _, Q = terms
     hp = [h - x for x in phs]
     gP = [sum(row) for row in gconst]
     gQ = [sum(x * y for x, y in zip(row, hp, strict=True)) for row in gconst]
@@ -546,18 +567,6 @@ def _coefficient_grads(
     A += GD * vc
     S += GD * fv
     return [gh, S * a - A * b, gfu, gfv, guc, gvc], [-x for x in ghp]
-
-
-def _arange(n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """``torch.arange(n)``, kept per size, dtype and device (see :func:`_constant`)."""
-    if torch.compiler.is_compiling():
-        return torch.arange(n, dtype=dtype, device=device)
-    key = ("arange", n, dtype, device)
-    t = _constants.get(key)
-    if t is None:
-        with torch.inference_mode(False):
-            t = _constants[key] = torch.arange(n, dtype=dtype, device=device)
-    return t
 
 
 def _check_out(out: object, shape: tuple[int, ...], features: Tensor, needs_grad: bool) -> Tensor:
