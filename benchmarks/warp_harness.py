@@ -59,6 +59,14 @@ POLICIES = ("retain", "system")
 #: same code measured 8.9 and 13.5 ms minutes apart): many short rounds put every method under the same
 #: drifts, where a few long ones let one method's block fall in a slow spell.
 ROUNDS = {"small": ((8, 2), (8, 2))}
+#: Pairs of adjacent blocks (``core.paired_ratio``) that measure the ratios the targets compare closely: the
+#: forward over the memory floor, and for the small case grid_sample on the expanded input over the warp
+#: (``--quick``: 3). ``name -> (part, numerator, denominator)``, per workload.
+PAIRS = 12
+PAIRED = {
+    "bevnet": {"floor": ("fwd", OURS, FLOOR)},
+    "small": {"gs_exp_fwd": ("fwd", GS_EXP, OURS), "gs_exp_fb": ("fb", GS_EXP, OURS)},
+}
 MARK_BEGIN, MARK_END = "<!-- bench_warp:begin -->", "<!-- bench_warp:end -->"
 
 
@@ -247,12 +255,17 @@ def measure(quick: bool, workloads: list[str], progress: Callable[[str], None] =
         (rf, bf), (rb, bb) = ((1, 3), (1, 2)) if quick else ROUNDS.get(wl, ((3, 4), (2, 3)))
         fwd = core.time_blocks({k: v["fwd"] for k, v in ms.items()}, rf, bf, progress)
         fb = core.time_blocks({k: v["fb"] for k, v in ms.items() if "fb" in v}, rb, bb, progress)
+        paired = {}
+        for name, (part, a, b) in PAIRED.get(wl, {}).items():
+            progress(f"{a} over {b} ({part}), in adjacent pairs of blocks")
+            paired[name] = core.paired_ratio(ms[a][part], ms[b][part], 3 if quick else PAIRS)
         peaks = {k: forward_peak_bytes(v["fwd"]) for k, v in ms.items()}
         res["workloads"][wl] = {
             "shape": dict(zip("BCHW", WORKLOADS[wl], strict=True), M=p["M"]),
             "output_bytes": p["B"] * p["M"] * p["C"] * p["H"] * p["W"] * 4,
             "fwd": fwd,
             "fwd_bwd": fb,
+            "paired": paired,
             "fwd_peak_bytes": peaks,
             "max_abs_error_vs_float64": errors(p, ms),
         }
@@ -393,15 +406,22 @@ def _ratio(r: dict, part: str, a: str, b: str) -> float:
     return r[part][a]["median_s"] / r[part][b]["median_s"]
 
 
+def _close_ratio(r: dict, name: str, part: str, a: str, b: str) -> float:
+    """``a``'s time over ``b``'s: from adjacent pairs of blocks where measured (``r["paired"][name]``,
+    :data:`PAIRED`), else from the two medians."""
+    paired = r.get("paired", {}).get(name)
+    return paired["median"] if paired else _ratio(r, part, a, b)
+
+
 def verdicts(policy: str, wl: str, r: dict) -> list[tuple[str, float, bool]]:
     """Issue 16's targets for this policy and workload: ``(what, value, met)``."""
     gs = [k for k in (GS_CAT, GS_EXP, GS_CL) if k in r["fwd"]]
     best_f = min(r["fwd"][k]["median_s"] for k in gs) / r["fwd"][OURS]["median_s"]
     best_b = min(r["fwd_bwd"][k]["median_s"] for k in gs) / r["fwd_bwd"][OURS]["median_s"]
-    floor = _ratio(r, "fwd", OURS, FLOOR)
+    floor = _close_ratio(r, "floor", "fwd", OURS, FLOOR)
     if wl == "small":
-        f = _ratio(r, "fwd", GS_EXP, OURS)
-        b = _ratio(r, "fwd_bwd", GS_EXP, OURS)
+        f = _close_ratio(r, "gs_exp_fwd", "fwd", GS_EXP, OURS)
+        b = _close_ratio(r, "gs_exp_fb", "fwd_bwd", GS_EXP, OURS)
         return [
             ("forward ≥ 1.5× grid_sample on the expanded input (predicted pose)", f, f >= 1.5),
             ("forward+backward ≥ 2× it", b, b >= 2),
@@ -482,6 +502,22 @@ def section(mi: dict, results: dict, command: str, prof: dict | None, quick: boo
                 ]
                 lines.append("Targets: " + "; ".join(said) + ".")
                 lines.append("")
+            close = []
+            for name, pr in r.get("paired", {}).items():
+                part, num, den = PAIRED[wl][name]
+                part = "fwd_bwd" if part == "fb" else part
+                what = "forward" if part == "fwd" else "forward+backward"
+                close.append(
+                    f"{what}, {num} over {den}: {pr['median']:.2f}× (quartiles {pr['q1']:.2f}–"
+                    f"{pr['q3']:.2f}×, {len(pr['ratios'])} pairs; the table's medians give "
+                    f"{_ratio(r, part, num, den):.2f}×)"
+                )
+            if close:
+                lines += [
+                    "Ratios the targets take from adjacent pairs of blocks (the table's medians are "
+                    "measured minutes apart, through this VM's drift in speed): " + "; ".join(close) + ".",
+                    "",
+                ]
     lines.append(
         "Ratios: each method's median time over `sdca bev_warp`'s (> 1: bev_warp is faster; the floor, "
         "allocating and filling a tensor of the output's size, < 1). Forward under `torch.no_grad`; "

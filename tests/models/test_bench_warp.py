@@ -33,6 +33,42 @@ def test_timing_runs_at_torchs_thread_count():
     assert seen and set(seen) == {2}
 
 
+class _DriftingClock:
+    """A fake clock: each call of a timed function costs its base time times the machine's "slowness",
+    which doubles after every ``every`` calls (a VM whose speed drifts)."""
+
+    def __init__(self, every: int):
+        self.now, self.calls, self.every = 0.0, 0, every
+
+    def __call__(self) -> float:
+        return self.now
+
+    def fn(self, cost: float):
+        def run():
+            self.now += cost * 2 ** (self.calls // self.every)
+            self.calls += 1
+
+        return run
+
+
+def test_paired_ratio_holds_through_drift():
+    # Two functions of 3 and 1 units: the speed halves after 200 calls, so medians of blocks measured
+    # apart would be off by up to 2×; adjacent blocks (7 and 20 calls: at least 20 units a block) see the
+    # true 3 in every pair but the one that straddles the change.
+    clk = _DriftingClock(every=200)
+    r = core.paired_ratio(clk.fn(3.0), clk.fn(1.0), pairs=9, block_s=20.0, clock=clk)
+    assert len(r["ratios"]) == 9
+    assert r["median"] == pytest.approx(3.0)
+    assert r["q1"] <= r["median"] <= r["q3"]
+    assert sum(x == pytest.approx(3.0) for x in r["ratios"]) == 8
+    # The order alternates: b first in odd pairs (b's block then a's).
+    order = []
+    core.paired_ratio(lambda: order.append("a"), lambda: order.append("b"), pairs=2, block_s=0.0)
+    assert order == ["a", "b", "a", "b", "a", "b", "b", "a"]  # warm-ups, sizing, pair 0, pair 1
+    with pytest.raises(ValueError, match="pairs"):
+        core.paired_ratio(lambda: None, lambda: None, pairs=0)
+
+
 def test_every_method_computes_the_same_warp_and_its_error_is_measured():
     # Independent implementations (grid_sample in both layouts, Kornia, a naive gather) against the
     # float64 grid_sample reference; Kornia differs only behind the camera (no depth test). bev_warp's
@@ -77,6 +113,12 @@ def test_verdicts_follow_the_ratios():
     assert [(round(v, 2), ok) for _, v, ok in system] == [(1.67, False), (3.33, False)]
     small = harness.verdicts("system", "small", r)  # against grid_sample on the expanded input
     assert [(round(v, 2), ok) for _, v, ok in small] == [(4.0, True), (5.0, True)]
+    # Where adjacent pairs of blocks measured a target's ratio, the target takes it.
+    pair = lambda m: {"median": m, "q1": m, "q3": m, "ratios": [m] * 3}
+    r["paired"] = {"floor": pair(2.1), "gs_exp_fwd": pair(1.4), "gs_exp_fb": pair(2.2)}
+    assert harness.verdicts("retain", "bevnet", r)[2][1:] == (2.1, False)
+    assert harness.verdicts("system", "bevnet", r)[0][1:] == (2.1, False)
+    assert [(v, ok) for _, v, ok in harness.verdicts("system", "small", r)] == [(1.4, False), (2.2, True)]
 
 
 @pytest.mark.skipif(not Path("/proc/stat").exists(), reason="needs /proc/stat")

@@ -177,6 +177,50 @@ def time_blocks(
     }
 
 
+def paired_ratio(
+    a: Callable[[], object],
+    b: Callable[[], object],
+    pairs: int,
+    block_s: float = 0.2,
+    clock: Callable[[], float] = time.perf_counter,
+) -> dict:
+    """The ratio of ``a``'s time per call over ``b``'s, from ``pairs`` pairs of adjacent blocks.
+
+    A ratio of two medians taken minutes apart (:func:`time_blocks` times every method of a round in
+    turn) carries this VM's drift in speed, ~1.5× over minutes; two blocks run back to back share it.
+    Each block is a few calls of at least ``block_s`` seconds together (sized by one call of each after a
+    warm-up call); the order alternates (``a`` first in even pairs, ``b`` first in odd ones), so neither
+    always runs on the other's leftovers. Returns the median ratio, its quartiles and every ratio.
+    """
+    if pairs < 1:
+        raise ValueError(f"pairs: expected a positive number of pairs, got {pairs}")
+    a(), b()
+
+    def calls(fn: Callable[[], object]) -> int:
+        t0 = clock()
+        fn()
+        return max(1, math.ceil(block_s / max(clock() - t0, 1e-9)))
+
+    def block(fn: Callable[[], object], n: int) -> float:
+        t0 = clock()
+        for _ in range(n):
+            fn()
+        return (clock() - t0) / n
+
+    na, nb = calls(a), calls(b)
+    ratios = []
+    for i in range(pairs):
+        if i % 2:
+            tb = block(b, nb)
+            ta = block(a, na)
+        else:
+            ta = block(a, na)
+            tb = block(b, nb)
+        ratios.append(ta / tb)
+    q1, _, q3 = statistics.quantiles(ratios, n=4, method="inclusive") if pairs > 1 else ratios * 3
+    return {"median": statistics.median(ratios), "q1": q1, "q3": q3, "ratios": ratios}
+
+
 def table(timings: dict) -> str:
     """A markdown table per workload: median ms and each method's time over bev_warp's."""
     lines = []
