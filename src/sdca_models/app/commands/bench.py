@@ -187,7 +187,8 @@ def paired_ratio(
     """The ratio of ``a``'s time per call over ``b``'s, from ``pairs`` pairs of adjacent blocks.
 
     A ratio of two medians taken minutes apart (:func:`time_blocks` times every method of a round in
-    turn) carries this VM's drift in speed, ~1.5× over minutes; two blocks run back to back share it.
+    turn) carries any drift in the machine's speed between them (a virtual machine's shared host); two
+    blocks run back to back share it.
     Each block is a few calls of at least ``block_s`` seconds together (sized by one call of each after a
     warm-up call); the order alternates (``a`` first in even pairs, ``b`` first in odd ones), so neither
     always runs on the other's leftovers. Returns the median ratio, its quartiles and every ratio.
