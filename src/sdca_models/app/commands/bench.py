@@ -143,6 +143,15 @@ def methods(p: dict) -> dict[str, dict[str, Callable[[], object]]]:
     }
 
 
+def _calls_for(
+    fn: Callable[[], object], seconds: float, clock: Callable[[], float] = time.perf_counter
+) -> int:
+    """How many calls of ``fn`` take at least ``seconds``, from the time of one call (made here)."""
+    t0 = clock()
+    fn()
+    return max(1, math.ceil(seconds / max(clock() - t0, 1e-6)))
+
+
 def time_blocks(
     fns: dict[str, Callable[[], object]], rounds: int, per_block: int, progress: Callable[[str], None]
 ) -> dict:
@@ -160,9 +169,7 @@ def time_blocks(
     for r in range(rounds):
         for name, fn in fns.items():
             progress(f"round {r + 1}/{rounds}: {name}")
-            t0 = time.perf_counter()
-            fn()
-            numbers[name] = max(1, math.ceil(0.05 / max(time.perf_counter() - t0, 1e-6)))
+            numbers[name] = _calls_for(fn, 0.05)
             timer = benchmark.Timer("fn()", globals={"fn": fn}, num_threads=torch.get_num_threads())
             samples[name] += [timer.timeit(numbers[name]).mean for _ in range(per_block)]
     return {
@@ -197,18 +204,13 @@ def paired_ratio(
         raise ValueError(f"pairs: expected a positive number of pairs, got {pairs}")
     a(), b()
 
-    def calls(fn: Callable[[], object]) -> int:
-        t0 = clock()
-        fn()
-        return max(1, math.ceil(block_s / max(clock() - t0, 1e-9)))
-
     def block(fn: Callable[[], object], n: int) -> float:
         t0 = clock()
         for _ in range(n):
             fn()
         return (clock() - t0) / n
 
-    na, nb = calls(a), calls(b)
+    na, nb = _calls_for(a, block_s, clock), _calls_for(b, block_s, clock)
     ratios = []
     for i in range(pairs):
         if i % 2:
