@@ -195,10 +195,12 @@ def paired_ratio(
 
     A ratio of two medians taken minutes apart (:func:`time_blocks` times every method of a round in
     turn) carries any drift in the machine's speed between them (a virtual machine's shared host); two
-    blocks run back to back share it.
-    Each block is a few calls of at least ``block_s`` seconds together (sized by one call of each after a
-    warm-up call); the order alternates (``a`` first in even pairs, ``b`` first in odd ones), so neither
-    always runs on the other's leftovers. Returns the median ratio, its quartiles and every ratio.
+    blocks run back to back share any drift slower than the pair. Swings within a pair still spread the
+    single ratios, the more where ``a`` and ``b`` differ in how much of their time is compute: the
+    quartiles show that spread. Each block is a few calls of at least ``block_s`` seconds together
+    (sized by one call of each after a warm-up call); the order alternates (``a`` first in even pairs,
+    ``b`` first in odd ones), so neither always runs on the other's leftovers. Returns the median ratio,
+    its quartiles and every ratio.
     """
     if pairs < 1:
         raise ValueError(f"pairs: expected a positive number of pairs, got {pairs}")
