@@ -61,12 +61,14 @@ POLICIES = ("retain", "system")
 ROUNDS = {"small": ((8, 2), (8, 2))}
 #: Pairs of adjacent blocks (``core.paired_ratio``) that measure the ratios the targets compare closely: the
 #: forward over the memory floor, and for the small case grid_sample on the expanded input over the warp
-#: (``--quick``: 3). ``name -> (part, numerator, denominator)``, per workload.
+#: (``--quick``: 3). ``name -> (part, numerator, denominator)``, per workload; ``part`` is the methods'
+#: key (``"fwd"``, ``"fb"``), :data:`RESULT_PART` the results' key for it.
 PAIRS = 12
 PAIRED = {
     "bevnet": {"floor": ("fwd", OURS, FLOOR)},
     "small": {"gs_exp_fwd": ("fwd", GS_EXP, OURS), "gs_exp_fb": ("fb", GS_EXP, OURS)},
 }
+RESULT_PART = {"fwd": "fwd", "fb": "fwd_bwd"}
 MARK_BEGIN, MARK_END = "<!-- bench_warp:begin -->", "<!-- bench_warp:end -->"
 
 
@@ -406,11 +408,14 @@ def _ratio(r: dict, part: str, a: str, b: str) -> float:
     return r[part][a]["median_s"] / r[part][b]["median_s"]
 
 
-def _close_ratio(r: dict, name: str, part: str, a: str, b: str) -> float:
-    """``a``'s time over ``b``'s: from adjacent pairs of blocks where measured (``r["paired"][name]``,
-    :data:`PAIRED`), else from the two medians."""
+def _close_ratio(r: dict, wl: str, name: str) -> float:
+    """The ratio :data:`PAIRED` names for workload ``wl``: from its adjacent pairs of blocks where
+    measured (``r["paired"][name]``), else from the two medians."""
     paired = r.get("paired", {}).get(name)
-    return paired["median"] if paired else _ratio(r, part, a, b)
+    if paired:
+        return paired["median"]
+    part, a, b = PAIRED[wl][name]
+    return _ratio(r, RESULT_PART[part], a, b)
 
 
 def verdicts(policy: str, wl: str, r: dict) -> list[tuple[str, float, bool]]:
@@ -418,14 +423,14 @@ def verdicts(policy: str, wl: str, r: dict) -> list[tuple[str, float, bool]]:
     gs = [k for k in (GS_CAT, GS_EXP, GS_CL) if k in r["fwd"]]
     best_f = min(r["fwd"][k]["median_s"] for k in gs) / r["fwd"][OURS]["median_s"]
     best_b = min(r["fwd_bwd"][k]["median_s"] for k in gs) / r["fwd_bwd"][OURS]["median_s"]
-    floor = _close_ratio(r, "floor", "fwd", OURS, FLOOR)
     if wl == "small":
-        f = _close_ratio(r, "gs_exp_fwd", "fwd", GS_EXP, OURS)
-        b = _close_ratio(r, "gs_exp_fb", "fwd_bwd", GS_EXP, OURS)
+        f = _close_ratio(r, wl, "gs_exp_fwd")
+        b = _close_ratio(r, wl, "gs_exp_fb")
         return [
             ("forward ≥ 1.5× grid_sample on the expanded input (predicted pose)", f, f >= 1.5),
             ("forward+backward ≥ 2× it", b, b >= 2),
         ]
+    floor = _close_ratio(r, wl, "floor")
     if policy == "retain":
         return [
             ("forward ≥ 2.5× the best grid_sample path", best_f, best_f >= 2.5),
@@ -505,7 +510,7 @@ def section(mi: dict, results: dict, command: str, prof: dict | None, quick: boo
             close = []
             for name, pr in r.get("paired", {}).items():
                 part, num, den = PAIRED[wl][name]
-                part = "fwd_bwd" if part == "fb" else part
+                part = RESULT_PART[part]
                 what = "forward" if part == "fwd" else "forward+backward"
                 close.append(
                     f"{what}, {num} over {den}: {pr['median']:.2f}× (quartiles {pr['q1']:.2f}–"

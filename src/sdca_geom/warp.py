@@ -434,9 +434,8 @@ class _CameraGrid(torch.autograd.Function):
     @staticmethod
     def backward(ctx, gX: Tensor, gY: Tensor, gw: Tensor):
         need = ctx.needs_input_grad[:7]
-        if (
-            torch.is_grad_enabled() and not torch.compiler.is_compiling()
-        ):  # create_graph: autograd through the tensor ops
+        if torch.is_grad_enabled() and not torch.compiler.is_compiling():
+            # create_graph: autograd through the tensor ops
             ins = ctx.saved_tensors
             wrt = [t for t, n in zip(ins, need, strict=True) if n]
             with torch.enable_grad():
