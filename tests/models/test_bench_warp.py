@@ -123,16 +123,24 @@ def test_verdicts_follow_the_ratios():
 
 @pytest.mark.skipif(not Path("/proc/stat").exists(), reason="needs /proc/stat")
 def test_other_processes_cpu_time_marks_a_run_as_shared():
-    # Another process spinning while a child measures shows in its share of the machine's CPU time
-    # (half of it or more with one spinning process on 2 cores; nothing of it counts against the
-    # child's own time), and that share, not the lagging load average, decides the "noisy" mark.
+    # Another process's CPU time while a child measures shows in the share of the machine's CPU time
+    # (nothing of it counts against the child's own time), and that share, not the lagging load
+    # average, decides the "noisy" mark. The spinner burns a fixed amount of CPU time, not of wall
+    # time: on a VM whose host steals cycles, a second of wall clock may hold half a second of CPU.
+    # Its CPU time, as the kernel accounts it to this process's children, is the independent check.
     import subprocess
 
-    spin = "import time\nt = time.time()\nwhile time.time() - t < 1.0: pass\n"
-    start = harness._cpu_seconds()
+    spin = "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.5: pass\n"
+    before, start = os.times(), harness._cpu_seconds()
     subprocess.run([sys.executable, "-c", spin], check=True)
-    share = harness._others_share(start, harness._cpu_seconds())
-    assert share is not None and share > 0.8 / (os.cpu_count() or 1)
+    end, after = harness._cpu_seconds(), os.times()
+    child = (after.children_user - before.children_user) + (after.children_system - before.children_system)
+    share = harness._others_share(start, end)
+    assert child >= 0.5 and share is not None
+    seen = share * (end[0] - start[0]) * (os.cpu_count() or 1)  # other processes' CPU seconds
+    tick = 2.0 * (os.cpu_count() or 1) / os.sysconf("SC_CLK_TCK")  # /proc/stat's resolution, both ends
+    # Other processes only add to it; the kernel's per-task and per-core clocks may differ a little.
+    assert seen >= 0.8 * child - tick
     mi = {"cores": 2, "threads": 2}
     lagging = {"load_before": (1.9, 0, 0), "load_after": (1.9, 0, 0)}
     assert not harness._shared({**lagging, "others_cpu_share": 0.01}, mi)
