@@ -165,8 +165,6 @@ class TestManyPairs:
         assert [(p["i"], p["j"]) for p in d["violating_pairs"]] == [(0, 1), (0, 2), (1, 2)]
 
     def test_picture_draws_a_bounded_collection(self, crowd, tmp_path, monkeypatch):
-        import time
-
         from matplotlib.collections import LineCollection
 
         cam, rep, maps, _ = crowd
@@ -179,9 +177,7 @@ class TestManyPairs:
 
         monkeypatch.setattr(A, "_save", keep)
         img = np.zeros((96, 128, 3), dtype=np.uint8)
-        t0 = time.perf_counter()
         path = A.save_analysis_picture(img, cam, maps, rep, tmp_path / "crowd.png")
-        elapsed = time.perf_counter() - t0
         assert path.read_bytes()[:4] == b"\x89PNG"
         (fig,) = figs
         image_ax, bev_ax = fig.axes[:2]  # then the colour bar
@@ -190,5 +186,5 @@ class TestManyPairs:
             assert sum(len(c.get_segments()) for c in cols) == A.MAX_DRAWN_PAIRS
             assert len(ax.lines) <= 2  # the view outline and the scale bar, not one line per pair
             assert len(ax.texts) <= 1  # no per-pair distance labels
+        # The drawn artists, not a clock, guard against the old hang (one ax.plot per pair).
         assert "showing 2,000 of 106,491 pairs" in image_ax.get_title()
-        assert elapsed < 60  # a guard against the hang (one ax.plot per pair took minutes)
