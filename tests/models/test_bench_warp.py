@@ -136,7 +136,7 @@ def test_other_processes_cpu_time_marks_a_run_as_shared():
     end, after = harness._cpu_seconds(), os.times()
     child = (after.children_user - before.children_user) + (after.children_system - before.children_system)
     share = harness._others_share(start, end)
-    assert child >= 0.5 and share is not None
+    assert child >= 0.45 and share is not None  # 0.5 s spun, less rusage's rounding
     seen = share * (end[0] - start[0]) * (os.cpu_count() or 1)  # other processes' CPU seconds
     tick = 2.0 * (os.cpu_count() or 1) / os.sysconf("SC_CLK_TCK")  # /proc/stat's resolution, both ends
     # Other processes only add to it; the kernel's per-task and per-core clocks may differ a little.
