@@ -408,14 +408,17 @@ def _ratio(r: dict, part: str, a: str, b: str) -> float:
     return r[part][a]["median_s"] / r[part][b]["median_s"]
 
 
+def _medians_ratio(r: dict, wl: str, name: str) -> float:
+    """The ratio :data:`PAIRED` names for workload ``wl``, from the two methods' medians in the tables."""
+    part, a, b = PAIRED[wl][name]
+    return _ratio(r, RESULT_PART[part], a, b)
+
+
 def _close_ratio(r: dict, wl: str, name: str) -> float:
     """The ratio :data:`PAIRED` names for workload ``wl``: from its adjacent pairs of blocks where
     measured (``r["paired"][name]``), else from the two medians."""
     paired = r.get("paired", {}).get(name)
-    if paired:
-        return paired["median"]
-    part, a, b = PAIRED[wl][name]
-    return _ratio(r, RESULT_PART[part], a, b)
+    return paired["median"] if paired else _medians_ratio(r, wl, name)
 
 
 def verdicts(policy: str, wl: str, r: dict) -> list[tuple[str, float, bool]]:
@@ -510,12 +513,11 @@ def section(mi: dict, results: dict, command: str, prof: dict | None, quick: boo
             close = []
             for name, pr in r.get("paired", {}).items():
                 part, num, den = PAIRED[wl][name]
-                part = RESULT_PART[part]
                 what = "forward" if part == "fwd" else "forward+backward"
                 close.append(
                     f"{what}, {num} over {den}: {pr['median']:.2f}× (quartiles {pr['q1']:.2f}–"
                     f"{pr['q3']:.2f}×, {len(pr['ratios'])} pairs; the table's medians give "
-                    f"{_ratio(r, part, num, den):.2f}×)"
+                    f"{_medians_ratio(r, wl, name):.2f}×)"
                 )
             if close:
                 lines += [
